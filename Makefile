@@ -1,0 +1,32 @@
+# lobby-sim: `make demo` (set-up plus the main job, end to end) and `make test`.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test test-slow lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	# torch first, pinned: this version is the CPU wheel; an open range would pull a CUDA build.
+	$(PY) -m pip install -q --disable-pip-version-check torch==2.13.0
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	PYTHONHASHSEED=0 $(VENV)/bin/lobby-sim demo --out demo_out
+
+test: $(STAMP)
+	PYTHONHASHSEED=0 $(PY) -m pytest -q
+
+test-slow: $(STAMP)
+	PYTHONHASHSEED=0 $(PY) -m pytest -q -m slow
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check lobby_sim envs policies tests benchmarks
+
+bench: $(STAMP)
+	$(VENV)/bin/lobby-sim bench all
+
+clean:
+	rm -rf $(VENV) demo_out build *.egg-info

@@ -1,0 +1,226 @@
+"""The world without an env: walking speeds, behaviours, contacts, departures, determinism."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from lobby_sim import World, load_scenario
+from lobby_sim.intentions import Behaviour
+from lobby_sim.pedestrians import Obstacles
+
+DT = 0.05
+
+
+def run(world: World, seconds: float, every: float = 0.25):
+    snaps = []
+    k = int(round(every / DT))
+    for i in range(int(round(seconds / DT))):
+        world.step(DT)
+        if (i + 1) % k == 0:
+            snaps.append(world.snapshot())
+    return snaps
+
+
+@pytest.fixture(scope="module")
+def busy_lobby():
+    cfg = load_scenario("a_lobby", {"arrivals.rate_per_minute": 8.0})
+    world = World(cfg, np.random.default_rng(7))
+    snaps = run(world, 1200.0)
+    return cfg, world, snaps
+
+
+def test_passing_speed_is_free_walking_speed(busy_lobby):
+    _, world, _ = busy_lobby
+    recs = [r for r in world.records.values()
+            if r.intention == "passing" and r.left_at is not None and r.time_walking > 4]
+    assert len(recs) > 30
+    speed = np.mean([r.mean_walking_speed for r in recs])
+    assert 1.2 <= speed <= 1.45  # published free walking speed is about 1.34 m/s
+
+
+def test_lost_visitors_are_slower_and_turn_more(busy_lobby):
+    _, world, _ = busy_lobby
+    done = [r for r in world.records.values() if r.left_at is not None and r.time_walking > 4]
+    lost = [r for r in done if r.intention == "lost"]
+    passing = [r for r in done if r.intention == "passing"]
+    assert len(lost) >= 5
+
+    def turns(rs):
+        return np.mean([r.heading_changes / (r.time_walking / 60) for r in rs])
+
+    assert np.mean([r.mean_walking_speed for r in lost]) < 0.8 * np.mean(
+        [r.mean_walking_speed for r in passing])
+    assert turns(lost) > 1.3 * turns(passing)
+
+
+def test_photo_takers_pose_in_front_of_robot(busy_lobby):
+    _, _, snaps = busy_lobby
+    posing = 0
+    still, facing = [], []
+    for s in snaps:
+        sel = s.phase == "pose"
+        if not sel.any():
+            continue
+        posing += int(sel.sum())
+        d = s.distances_to_robot()[sel]
+        speed = np.linalg.norm(s.velocities[sel], axis=1)
+        assert np.all((d > 1.0) & (d < 4.0))
+        still.extend(speed < 0.2)  # standing, unless somebody squeezes past
+        assert np.all(s.phone_raised[sel])
+        facing.extend(s.facing_robot()[sel] > 0.8)
+    assert posing > 20
+    assert np.mean(still) > 0.9
+    assert np.mean(facing) > 0.9
+
+
+def test_group_members_walk_together(busy_lobby):
+    _, _, snaps = busy_lobby
+    checked = 0
+    for s in snaps:
+        for g in np.unique(s.group_ids[s.group_ids >= 0]):
+            sel = (s.group_ids == g) & (s.phase == "walk")
+            # Only mid-lobby: at doors people file through one by one.
+            p = s.positions[sel]
+            if len(p) < 2 or (p[:, 0] < 1.5).any() or (p[:, 0] > 14.5).any() or (
+                    p[:, 1] > 10.5).any():
+                continue
+            spread = np.linalg.norm(p[:, None] - p[None], axis=-1).max()
+            checked += 1
+            assert spread < 2.0 * (len(p) - 1) + 0.5  # neighbours within 2 m
+    assert checked > 20
+
+
+def test_no_overlap_with_walls_or_people(busy_lobby):
+    cfg, _, snaps = busy_lobby
+    obs = Obstacles(cfg.lobby, cfg.robot.position, cfg.robot.radius)
+    r = cfg.pedestrians.radius
+    for s in snaps:
+        p = s.positions
+        if len(p) > 1:
+            d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(len(p)) * 9
+            assert d.min() > 2 * r - 0.08  # a few centimetres of contact slop
+        for cx, cy, cr in obs.circles:
+            assert (np.linalg.norm(p - (cx, cy), axis=1) > cr + r - 0.05).all()
+        a, b = obs.segments[None, :, :2], obs.segments[None, :, 2:]
+        ab = b - a
+        t = np.clip(((p[:, None] - a) * ab).sum(-1) / (ab * ab).sum(-1), 0, 1)
+        dist = np.linalg.norm(p[:, None] - (a + t[..., None] * ab), axis=-1)
+        assert dist.min(initial=9) > r - 0.05
+
+
+def test_everyone_leaves_in_bounded_time(busy_lobby):
+    cfg, world, _ = busy_lobby
+    limit = cfg.pedestrians.max_stay + 60
+    for rec in world.records.values():
+        assert not rec.forced_out
+        if rec.entered_at < world.time - limit:
+            assert rec.left_at is not None and rec.left_at - rec.entered_at < limit
+    assert len(world.space.bodies) == len(world.peds)
+
+
+def test_single_pedestrian_reaches_its_exit():
+    cfg = load_scenario("a_lobby", {"arrivals.rate_per_minute": 0.0,
+                                    "arrivals.initial_parties": 0.0})
+    world = World(cfg, np.random.default_rng(0))
+    assert world._spawn_party("passing", 0)  # main door (west)
+    world._rebuild_arrays()
+    ped = world.peds[0]
+    for _ in range(int(40 / DT)):
+        world.step(DT)
+    rec = world.records[ped.ped_id]
+    assert rec.left_at is not None
+    dist = rec.distance_walked
+    assert dist > 5.0 and rec.mean_walking_speed > 1.0
+
+
+def test_robot_head_turns_at_bounded_rate():
+    cfg = load_scenario("a_lobby", {"arrivals.rate_per_minute": 0.0,
+                                    "arrivals.initial_parties": 0.0})
+    world = World(cfg, np.random.default_rng(0))
+    world.robot.command_head(world.robot.yaw + 1.0)
+    world.robot.busy_until = 10.0
+    world.robot.action_id = 1
+    yaws = []
+    for _ in range(20):
+        world.step(DT)
+        yaws.append(world.snapshot().robot_head_yaw)
+    steps = np.abs(np.diff(yaws))
+    assert steps.max() <= cfg.robot.head_turn_rate * DT + 1e-9
+    assert yaws[-1] == pytest.approx(world.robot.yaw + 1.0)
+    world.robot.command_head(world.robot.yaw + 3.0)  # beyond the head's range: clamped
+    assert world.robot.head_command == pytest.approx(world.robot.yaw + cfg.robot.head_yaw_limit)
+
+
+def test_engaged_person_stops_and_annoyed_person_speeds_up():
+    cfg = load_scenario("a_lobby", {"arrivals.rate_per_minute": 0.0,
+                                    "arrivals.initial_parties": 0.0})
+    for kind in ("engage", "annoyed"):
+        world = World(cfg, np.random.default_rng(3))
+        world._spawn_party("lost", 0)
+        world._rebuild_arrays()
+        pid = world.peds[0].ped_id
+        run(world, 6.0)
+        before = world.peds[0].preferred_speed
+        world.apply_response(pid, kind)
+        snaps = run(world, 2.0)
+        i = snaps[-1].index_of(pid)
+        if kind == "engage":
+            assert snaps[-1].engaged[i]
+            assert np.linalg.norm(snaps[-1].velocities[i]) < 0.2
+            assert snaps[-1].facing_robot()[i] > 0.9
+        else:
+            assert snaps[-1].annoyed[i]
+            assert isinstance(world.peds[0].behaviour, Behaviour)
+            assert world.peds[0].behaviour.resume_speed > before
+            assert world.peds[0].leaving
+
+
+def snapshot_bytes(snaps):
+    out = []
+    for s in snaps:
+        out.append((s.time, s.ped_ids.tobytes(), s.positions.tobytes(), s.head_yaw.tobytes(),
+                    s.obj_positions.tobytes(), tuple(s.phase)))
+    return out
+
+
+def test_same_seed_same_snapshots_bit_for_bit():
+    cfg = load_scenario("b_lobby")
+    a = snapshot_bytes(run(World(cfg, np.random.default_rng(11), warmup=5.0), 30.0))
+    b = snapshot_bytes(run(World(cfg, np.random.default_rng(11), warmup=5.0), 30.0))
+    c = snapshot_bytes(run(World(cfg, np.random.default_rng(12), warmup=5.0), 30.0))
+    assert a == b
+    assert a != c
+
+
+def test_warmup_fills_the_lobby_and_resets_the_clock():
+    cfg = load_scenario("a_lobby")
+    counts = []
+    for seed in range(5):
+        world = World(cfg, np.random.default_rng(seed), warmup=60.0)
+        assert world.time == 0.0
+        snap = world.snapshot()
+        assert (snap.entered_at <= 0).all()
+        counts.append(snap.num_pedestrians)
+    assert sum(c > 0 for c in counts) >= 4
+
+
+def test_bad_rng_is_refused():
+    with pytest.raises(TypeError, match="Generator"):
+        World(load_scenario("a_lobby"), rng=0)  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_three_hours_without_error_or_growth():
+    cfg = load_scenario("a_lobby")
+    world = World(cfg, np.random.default_rng(1))
+    for k in range(int(3 * 3600 / DT)):
+        world.step(DT)
+        if k % 2000 == 0:
+            snap = world.snapshot()
+            assert np.isfinite(snap.positions).all() and np.isfinite(snap.head_yaw).all()
+            assert len(world.space.bodies) == len(world.peds) < 60
+    assert not any(r.forced_out for r in world.records.values())
+    assert math.isfinite(world.time)
