@@ -577,7 +577,7 @@ def _a_lobby() -> ScenarioConfig:
                 Portal("corridor_e", "corridor", (16.0, 7.0), 2.0, 1.5, 1.5),
             ),
             obstacles=(
-                Obstacle("desk", "desk", "box", (8.0, 0.6), (3.0, 0.8), height=1.1),
+                Obstacle("desk", "desk", "box", (8.0, 2.1), (3.0, 0.8), height=1.1),
                 Obstacle("pillar_w", "pillar", "circle", (4.0, 7.5), (0.4, 0.0)),
                 Obstacle("pillar_e", "pillar", "circle", (12.0, 7.5), (0.4, 0.0)),
                 Obstacle("plant", "plant", "circle", (14.8, 1.2), (0.45, 0.0), height=1.4),
@@ -594,7 +594,7 @@ def _a_lobby() -> ScenarioConfig:
             ),
             waiting_area=(12.4, 9.0, 15.2, 10.4),
         ),
-        robot=RobotConfig(position=(8.0, 1.5)),
+        robot=RobotConfig(position=(8.0, 3.0)),
         sensor=SensorConfig(light=1.0, backlit=False),
     )
 
@@ -613,7 +613,7 @@ def _b_lobby() -> ScenarioConfig:
                 Portal("corridor_e", "corridor", (14.0, 9.0), 2.0, 1.5, 1.5),
             ),
             obstacles=(
-                Obstacle("desk", "desk", "box", (7.0, 0.6), (2.6, 0.8), height=1.1),
+                Obstacle("desk", "desk", "box", (7.0, 1.6), (2.6, 0.8), height=1.1),
                 Obstacle("pillar_w", "pillar", "circle", (3.5, 7.5), (0.45, 0.0)),
                 Obstacle("pillar_e", "pillar", "circle", (10.5, 7.5), (0.45, 0.0)),
                 Obstacle("pillar_n", "pillar", "circle", (7.0, 10.5), (0.45, 0.0)),
@@ -629,7 +629,7 @@ def _b_lobby() -> ScenarioConfig:
             ),
             waiting_area=(1.6, 9.6, 3.0, 12.4),
         ),
-        robot=RobotConfig(position=(7.0, 1.5)),
+        robot=RobotConfig(position=(7.0, 2.5)),
         sensor=SensorConfig(
             light=0.45,
             backlit=True,

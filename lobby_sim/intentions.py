@@ -270,8 +270,8 @@ class Lost(Behaviour):
         self.route = [world.clamp_inside(p) for p in self.route]
         # Lost visitors first drift toward the middle of the lobby, where the robot is seen.
         middle = world.robot_xy + np.array(
-            [math.cos(world.robot_yaw), math.sin(world.robot_yaw)]) * float(rng.uniform(2.5, 4.5))
-        self.route.insert(0, middle + rng.normal(0.0, 0.8, 2))
+            [math.cos(world.robot_yaw), math.sin(world.robot_yaw)]) * float(rng.uniform(1.8, 3.0))
+        self.route.insert(0, world.clamp_inside(middle + rng.normal(0.0, 0.5, 2)))
         self.scan_seconds = 0.0
         self.speed = ped.preferred_speed * float(rng.uniform(0.45, 0.65))
         self.resume_speed = ped.preferred_speed
@@ -294,7 +294,11 @@ class Lost(Behaviour):
                 self.stand(ped, None, "hesitate")
                 self.timer, self.scan_seconds = 0.0, float(rng.uniform(1.0, 2.5))
             elif ped.goal is not None and _reached(ped, ped.goal, 0.5):
-                self.stand(ped, None, "scan")
+                # Near the reception desk a lost visitor usually turns to it, looking for help.
+                near_robot = _dist(ped.position, world.robot_xy) < 4.0
+                face = _yaw_to(ped.position, world.robot_xy) if (
+                    near_robot and rng.random() < 0.7) else None
+                self.stand(ped, face, "scan")
                 self.timer, self.scan_seconds = 0.0, float(rng.uniform(3.0, 6.0))
         elif ped.phase in ("scan", "hesitate"):
             ped.head_offset = 1.2 * math.sin(1.6 * self.timer)

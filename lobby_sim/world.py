@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pymunk
@@ -167,6 +168,7 @@ class World:
         """(kind, ped_id) since the last :meth:`drain_events`: "arrived", "left"."""
         self._next_id = 1
         self._next_group = 1
+        self._forced_attributes: dict[str, Any] = {}
         self._portal_arrival_p = self._normalised([p.arrival_weight for p in cfg.lobby.portals])
         self._mix_names = [k for k in INTENTIONS if cfg.arrivals.intention_mix.get(k, 0) > 0]
         self._mix_p = self._normalised([cfg.arrivals.intention_mix[k] for k in self._mix_names])
@@ -386,6 +388,33 @@ class World:
                 w = np.array([p.exit_weight for p in portals], float)
         return portals[int(self.rng.choice(len(portals), p=w / w.sum()))].name
 
+    def spawn_party(self, intention: str, portal: str, **attributes: Any) -> list[int]:
+        """Add a party now at the portal named ``portal`` (scripted scenarios and tests).
+
+        Args:
+            intention: one of ``config.INTENTIONS``.
+            portal: a portal name of the lobby.
+            **attributes: fixed attributes for every member (e.g. ``hurried=True``,
+                ``gender="female"``, ``carries=(4,)``), overriding the drawn ones.
+
+        Returns:
+            The ids of the new pedestrians ([] if the doorway was occupied).
+        """
+        if intention not in INTENTIONS:
+            raise ValueError(f"intention: expected one of {INTENTIONS}, got {intention!r}")
+        names = [p.name for p in self.cfg.lobby.portals]
+        if portal not in names:
+            raise ValueError(f"portal: expected one of {names}, got {portal!r}")
+        self._sync_to_peds()
+        first = self._next_id
+        self._forced_attributes = attributes
+        try:
+            ok = self._spawn_party(intention, names.index(portal))
+        finally:
+            self._forced_attributes = {}
+        self._rebuild_arrays()
+        return list(range(first, self._next_id)) if ok else []
+
     def _spawn_party(self, intention: str, portal_index: int) -> bool:
         """Add a party at a portal; False (try later) if the doorway is occupied."""
         cfg, rng = self.cfg, self.rng
@@ -431,6 +460,9 @@ class World:
         cfg, rng = self.cfg.pedestrians, self.rng
         attrs = sample_attributes(rng, intention, child_allowed=child_ok)
         hurried = intention == "passing" and rng.random() < self.cfg.arrivals.hurried_fraction
+        forced = dict(self._forced_attributes)
+        hurried = bool(forced.pop("hurried", hurried))
+        attrs.update(forced)
         speed = float(np.clip(rng.normal(*cfg.preferred_speed), 0.8, cfg.max_speed / 1.3))
         if hurried:
             speed *= cfg.hurried_speed_factor

@@ -1,0 +1,291 @@
+"""The Gymnasium environment: a receptionist robot deciding when, whom and how to greet."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from lobby_sim.actions import ActionLibrary, default_library
+from lobby_sim.config import ScenarioConfig, load_scenario
+from lobby_sim.expert import SOCIAL_ZONE, ScriptedExpert
+from lobby_sim.responses import Response, ResponseModel, is_receptive, reward_terms
+from lobby_sim.snapshot import CLASS_NAMES, CLASS_PERSON, WorldSnapshot
+from lobby_sim.tokens import TokenFrame, VisualTokenSensor
+from lobby_sim.world import World
+
+WARMUP_SECONDS = 20.0
+"""Simulated before the first observation, so the lobby is lived in at the start [s]."""
+
+
+class LobbyGreetingEnv(gym.Env):
+    """A receptionist robot in an office lobby decides when, whom and how to greet.
+
+    ## Description
+    A 2D pymunk lobby holds pedestrians with intentions (passing, photo-taking, lost, groups,
+    approaching, waiting). The robot's camera turns what it sees into the visual tokens of the
+    TFVT-HRI paper (ICRA 2021): per detected object a D-dimensional appearance feature, a box
+    and a class, the top M per frame, over the last N frames. Each step (0.25 s) the robot may
+    start one multi-modal action (utterance, expression, motion) addressed to some of the people
+    it sees; they respond (engage, acknowledge, ignore, annoyed) and change what they do.
+
+    ## Action Space
+    ``MultiDiscrete([K + 1] + [2] * M)``: the action id (0 = NULL, do not initiate; 1..K index
+    the action library) and one target bit per token slot of the latest frame. Target bits on
+    slots that are padding or not a person are ignored. An action chosen while the robot is
+    still executing the previous one is ignored (``info["executed_action"]["id"]`` is then 0).
+    Wrong shapes, ids out of range and non-integer values raise ``ValueError``.
+
+    ## Observation Space
+    A flat ``Dict`` of the latest N frames (oldest first; frames before the episode start are
+    padding): ``features (N, M, D) float32``, ``boxes (N, M, 4) float32`` (normalised x1, y1,
+    x2, y2), ``classes (N, M) int64`` (0 padding, 1 person, 2 backpack, 3 handbag, 4 suitcase,
+    5 tie, 6 cell phone), ``mask (N, M) int8`` (1 = valid token).
+
+    ## Rewards
+    The sum of the response terms (weights in the scenario's ``rewards``): per addressed person
+    engage / acknowledge / ignore / annoyed; a missed opportunity when a receptive visitor
+    leaves without ever engaging; a small cost per started action, and a penalty for an action
+    that addresses nobody. The terms are in ``info["rewards"]``.
+
+    ## Starting State
+    The world is simulated for 20 s (``warmup``) from an empty lobby with a few parties
+    arriving, then the first observation is taken.
+
+    ## Episode End
+    Never terminated; truncated after ``episode.seconds`` of the scenario (default 60 s).
+
+    ## Arguments
+    ``scenario`` (a preset name such as "a_lobby" / "b_lobby", a YAML path or a
+    ScenarioConfig), ``history`` N (default 10), ``render_mode`` (None or "rgb_array"),
+    ``overrides`` (dotted-path scenario overrides, e.g. ``{"sensor.feature_dim": 64}``),
+    ``actions`` (path of an action-library CSV, or an ActionLibrary; default: the shipped one),
+    ``warmup`` [s].
+
+    ``info``: ``expert_action`` (the scripted expert's label for this observation, in the
+    action format), ``rewards``, ``token_person_ids`` / ``token_owner_ids`` (M,) (-1 = none),
+    ``token_false_positive``, ``responses`` (list of (person id, response)),
+    ``executed_action`` (id, utterance, expression, motion, category, targets, time; id 0 when
+    nothing was started), ``time`` [s], ``intentions`` of the persons in the
+    latest frame's slots ("" = none).
+
+    ## Version History
+    * v0: initial version.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(
+        self,
+        scenario: str | os.PathLike[str] | ScenarioConfig = "a_lobby",
+        history: int = 10,
+        render_mode: str | None = None,
+        overrides: Mapping[str, Any] | None = None,
+        actions: str | os.PathLike[str] | ActionLibrary | None = None,
+        warmup: float = WARMUP_SECONDS,
+    ):
+        if not isinstance(history, int) or history < 1:
+            raise ValueError(f"history: expected a positive number of frames, got {history!r}")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode: expected None or 'rgb_array', got {render_mode!r}")
+        self.cfg = load_scenario(scenario, overrides)
+        if isinstance(actions, ActionLibrary):
+            self.library = actions
+        else:
+            self.library = default_library() if actions is None else ActionLibrary.load(actions)
+        self.history = history
+        self.render_mode = render_mode
+        self.warmup = float(warmup)
+        sen = self.cfg.sensor
+        n, m, d = history, sen.max_tokens, sen.feature_dim
+        self.observation_space = spaces.Dict({
+            "features": spaces.Box(-np.inf, np.inf, (n, m, d), np.float32),
+            "boxes": spaces.Box(0.0, 1.0, (n, m, 4), np.float32),
+            "classes": spaces.Box(0, len(CLASS_NAMES) - 1, (n, m), np.int64),
+            "mask": spaces.Box(0, 1, (n, m), np.int8),
+        })
+        self.action_space = spaces.MultiDiscrete([len(self.library)] + [2] * m)
+        self.sensor = VisualTokenSensor(self.cfg)
+        self.responses = ResponseModel(self.library)
+        self._substeps = self.cfg.episode.sim_hz // self.cfg.episode.policy_hz
+        self._dt = 1.0 / self.cfg.episode.sim_hz
+        self.world: World | None = None
+        self.last_frame: TokenFrame | None = None
+        self.last_snapshot: WorldSnapshot | None = None
+
+    # ---------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start a new episode; ``seed`` is the only way randomness enters."""
+        super().reset(seed=seed)
+        if options and "config" in options:
+            self.cfg = load_scenario(options["config"])
+        world_rng, self._sensor_rng, self._response_rng, expert_rng = self.np_random.spawn(4)
+        self.world = World(self.cfg, world_rng, warmup=self.warmup)
+        self.expert = ScriptedExpert(self.library, expert_rng, self.cfg.sensor.max_tokens)
+        sen = self.cfg.sensor
+        n, m, d = self.history, sen.max_tokens, sen.feature_dim
+        self._features = np.zeros((n, m, d), np.float32)
+        self._boxes = np.zeros((n, m, 4), np.float32)
+        self._classes = np.zeros((n, m), np.int64)
+        self._mask = np.zeros((n, m), np.int8)
+        self._head = 0
+        self.visitors: dict[int, dict[str, Any]] = {}
+        self._observe()
+        idle = {"id": 0, "utterance": "", "expression": "", "motion": "", "category": "",
+                "targets": [], "time": self.last_snapshot.time}
+        return self._obs(), self._info(idle, [], self._zero_rewards())
+
+    def step(self, action):
+        """Start (or not) an action, advance 0.25 s, and observe."""
+        if self.world is None:
+            raise RuntimeError("step() called before reset()")
+        action_id, target_slots = self._validate(action)
+        snap = self.last_snapshot
+        # A fixed schema (id 0 = nothing started), so vector envs can stack infos.
+        executed = {"id": 0, "utterance": "", "expression": "", "motion": "", "category": "",
+                    "targets": [], "time": snap.time}
+        responses: list[Response] = []
+        started = False
+        had_target = False
+        if action_id and not snap.robot_busy:
+            frame = self.last_frame
+            person = (frame.classes == CLASS_PERSON) & (frame.person_ids >= 0)
+            targets = [int(p) for p in frame.person_ids[target_slots & person]]
+            started, had_target = True, bool(targets)
+            self.world.start_robot_action(action_id, targets, self.library.duration(action_id))
+            responses = self.responses.respond(snap, action_id, targets, self._response_rng)
+            for r in responses:
+                self.world.apply_response(r.ped_id, r.kind)
+                self._note_response(r, snap.time)
+            act = self.library.actions[action_id]
+            executed = {
+                "id": action_id, "utterance": self.library.utterance_text(action_id,
+                                                                          snap.clock_hour),
+                "expression": act.expression, "motion": act.motion, "category": act.category,
+                "targets": targets, "time": snap.time,
+            }
+        for _ in range(self._substeps):
+            self.world.step(self._dt)
+        missed = self._departures()
+        self._observe()
+        rewards = reward_terms(self.cfg.rewards, responses, started, had_target, missed)
+        reward = float(sum(rewards.values()))
+        truncated = self.world.time >= self.cfg.episode.seconds - 1e-9
+        return self._obs(), reward, False, truncated, self._info(executed, responses, rewards)
+
+    # ---------------------------------------------------------------------------------
+    def _validate(self, action) -> tuple[int, np.ndarray]:
+        a = np.asarray(action)
+        m = self.cfg.sensor.max_tokens
+        if a.shape != (1 + m,):
+            raise ValueError(f"action: expected shape ({1 + m},) = [action id, {m} target bits],"
+                             f" got {a.shape}")
+        if not np.issubdtype(a.dtype, np.integer):
+            if not np.all(np.isfinite(a)) or not np.all(a == np.round(a)):
+                raise ValueError("action: expected integers (got NaN, inf or a fraction)")
+            a = a.astype(np.int64)
+        if not 0 <= a[0] < len(self.library):
+            raise ValueError(f"action[0]: expected an action id in [0, {len(self.library) - 1}],"
+                             f" got {int(a[0])}")
+        bits = a[1:]
+        if np.any((bits != 0) & (bits != 1)):
+            raise ValueError("action[1:]: expected target bits of 0 or 1")
+        return int(a[0]), bits.astype(bool)
+
+    def _observe(self) -> None:
+        snap = self.world.snapshot()
+        frame = self.sensor.observe(snap, self._sensor_rng)
+        self.last_snapshot, self.last_frame = snap, frame
+        # A ring buffer of frames: writing one frame costs one frame, not a shift of N.
+        slot = self._head
+        self._features[slot] = frame.features
+        self._boxes[slot] = frame.boxes
+        self._classes[slot] = frame.classes
+        self._mask[slot] = frame.mask
+        self._head = (slot + 1) % self.history
+        self._order = (np.arange(self.history) + self._head) % self.history  # oldest first
+        self._track_visitors(snap)
+        self.expert_action = self.expert.act(snap, frame.person_ids, frame.classes)
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        o = self._order  # np.take copies: the caller may keep the observation
+        return {"features": np.take(self._features, o, axis=0),
+                "boxes": np.take(self._boxes, o, axis=0),
+                "classes": np.take(self._classes, o, axis=0),
+                "mask": np.take(self._mask, o, axis=0)}
+
+    def _zero_rewards(self) -> dict[str, float]:
+        return reward_terms(self.cfg.rewards, [], False, False, 0)
+
+    def _info(self, executed, responses, rewards) -> dict[str, Any]:
+        frame, snap = self.last_frame, self.last_snapshot
+        slot_intent = np.full(frame.person_ids.shape, "", dtype="<U12")
+        for k, pid in enumerate(frame.person_ids.tolist()):
+            row = snap.index_of(pid) if pid >= 0 else -1
+            if row >= 0:
+                slot_intent[k] = snap.intentions[row]
+        return {
+            "expert_action": self.expert_action.copy(),
+            "rewards": rewards,
+            "token_person_ids": frame.person_ids.copy(),
+            "token_owner_ids": frame.owner_ids.copy(),
+            "token_false_positive": frame.false_positive.copy(),
+            "intentions": slot_intent.tolist(),
+            "responses": [(r.ped_id, r.kind) for r in responses],
+            "executed_action": executed,
+            "time": snap.time,
+        }
+
+    # ---------------------------------------------------------------------------------
+    # visitor bookkeeping for the online metrics (success, annoyance, latency)
+
+    def _track_visitors(self, snap: WorldSnapshot) -> None:
+        dist = snap.distances_to_robot()
+        for row, pid in enumerate(snap.ped_ids.tolist()):
+            v = self.visitors.get(pid)
+            if v is None:
+                v = self.visitors[pid] = {
+                    "intention": str(snap.intentions[row]), "entered": float(
+                        snap.entered_at[row]), "zone_time": None, "greeted_time": None,
+                    "engaged": False, "annoyed": False, "addressed": 0, "left": None,
+                    "addressing_robot_time": None,
+                }
+            if v["zone_time"] is None and dist[row] <= SOCIAL_ZONE[1]:
+                v["zone_time"] = snap.time
+            if v["addressing_robot_time"] is None and snap.phase[row] == "wait_service" \
+                    and snap.waving[row]:
+                v["addressing_robot_time"] = snap.time
+
+    def _note_response(self, r: Response, now: float) -> None:
+        v = self.visitors.get(r.ped_id)
+        if v is None:
+            return
+        v["addressed"] += 1
+        if v["greeted_time"] is None:
+            v["greeted_time"] = now
+        v["engaged"] |= r.kind == "engage"
+        v["annoyed"] |= r.kind == "annoyed"
+
+    def _departures(self) -> int:
+        missed = 0
+        for kind, pid in self.world.drain_events():
+            v = self.visitors.get(pid)
+            if kind == "left" and v is not None:
+                v["left"] = self.world.time
+                if is_receptive(v["intention"]) and not v["engaged"]:
+                    missed += 1
+        return missed
+
+    # ---------------------------------------------------------------------------------
+    def render(self):
+        """A top-down picture of the lobby (``render_mode="rgb_array"``)."""
+        if self.render_mode != "rgb_array" or self.last_snapshot is None:
+            return None
+        from lobby_sim.viz.topdown import render_topdown
+
+        return render_topdown(self.cfg, self.last_snapshot,
+                              targets=self.last_snapshot.robot_targets)

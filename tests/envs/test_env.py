@@ -1,0 +1,206 @@
+"""The env through Gymnasium's and SB3's own checkers, determinism, pickling, vector envs."""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+
+import envs
+from envs import ENV_IDS
+
+SMALL = {"sensor.feature_dim": 32, "episode.seconds": 10.0}
+
+# Warnings we accept from the checkers, and why.
+ALLOWED_WARNINGS = (
+    # Our observation Boxes are rank 3 (frames x tokens x features), as DESIGN.md specifies;
+    # SB3 only warns that its default CNN/MLP extractors would not know them.
+    "unconventional shape",
+    # Features are unbounded appearance vectors; SB3 cannot normalise them and says so.
+    "inf",
+    # `boxes` (N, M, 4) has the shape of a 4-channel image to SB3's heuristic; it is token
+    # geometry, read by TFVT's own extractor, never by a CNN.
+    "boxes is an image",
+    "minimal resolution for an image",
+)
+
+
+def _check_warnings(record):
+    bad = [str(w.message) for w in record
+           if not any(a in str(w.message) for a in ALLOWED_WARNINGS)]
+    assert not bad, bad
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_gymnasium_check_env(env_id):
+    env = gym.make(env_id, overrides=SMALL)
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        gym_check_env(env.unwrapped, skip_render_check=True)
+    _check_warnings(record)
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_sb3_check_env(env_id):
+    from stable_baselines3.common.env_checker import check_env
+
+    env = gym.make(env_id, overrides=SMALL)
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped, warn=True)
+    _check_warnings(record)
+
+
+def test_default_spaces_match_the_design():
+    env = gym.make("LobbyGreeting-v0")
+    obs, info = env.reset(seed=0)
+    assert obs["features"].shape == (10, 20, 512) and obs["features"].dtype == np.float32
+    assert obs["boxes"].shape == (10, 20, 4)
+    assert obs["classes"].shape == (10, 20) and obs["classes"].dtype == np.int64
+    assert obs["mask"].shape == (10, 20) and obs["mask"].dtype == np.int8
+    nvec = env.action_space.nvec
+    assert nvec[0] == len(env.unwrapped.library) >= 1001 and (nvec[1:] == 2).all()
+    # Frames before the episode start are padding.
+    assert obs["mask"][:-1].sum() == 0
+    for key in ("expert_action", "rewards", "token_person_ids"):
+        assert key in info
+    assert info["token_person_ids"].shape == (20,)
+
+
+def rollout(env, seed, steps=40, policy="random"):
+    obs, info = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    out = [obs]
+    rewards = []
+    for _ in range(steps):
+        a = info["expert_action"] if policy == "expert" else env.action_space.sample()
+        obs, r, term, trunc, info = env.step(a)
+        assert env.observation_space.contains(obs)
+        out.append(obs)
+        rewards.append((r, tuple(sorted(info["rewards"].items())), tuple(info["responses"])))
+        if term or trunc:
+            break
+    return out, rewards
+
+
+def test_seeded_rollouts_identical_and_seeds_differ():
+    env = gym.make("LobbyGreeting-v0", overrides={"sensor.feature_dim": 32})
+    a, ra = rollout(env, 3)
+    b, rb = rollout(env, 3)
+    c, _ = rollout(env, 4)
+    assert ra == rb
+    for x, y in zip(a, b):
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])
+    assert any(not np.array_equal(x["features"], y["features"]) for x, y in zip(a, c))
+
+
+def test_truncates_at_episode_length():
+    env = gym.make("LobbyGreeting-v0", overrides=SMALL)
+    env.reset(seed=0)
+    steps = 0
+    trunc = False
+    while not trunc:
+        *_, trunc, _ = env.step(np.zeros(21, np.int64))
+        steps += 1
+    assert steps == 40  # 10 s at 4 Hz
+
+
+def test_pickle_round_trip_continues_identically():
+    env = gym.make("LobbyGreeting-v0", overrides={"sensor.feature_dim": 32}).unwrapped
+    env.reset(seed=5)
+    for _ in range(8):
+        env.step(env.expert_action)
+    clone = pickle.loads(pickle.dumps(env))
+    for _ in range(12):
+        a = env.expert_action
+        o1, r1, *_ = env.step(a)
+        o2, r2, *_ = clone.step(a)
+        assert r1 == r2
+        np.testing.assert_array_equal(o1["features"], o2["features"])
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros(5, np.int64), "shape"),
+    (np.r_[99999, np.zeros(20)].astype(np.int64), "action id"),
+    (np.r_[np.nan, np.zeros(20)], "NaN"),
+    (np.r_[1, 2, np.zeros(19)].astype(np.int64), "target bits"),
+])
+def test_invalid_actions_raise_clear_errors(bad, match):
+    env = gym.make("LobbyGreeting-v0", overrides=SMALL)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=match):
+        env.step(bad)
+
+
+def test_target_bits_on_padding_are_ignored():
+    env = gym.make("LobbyGreeting-v0", overrides=SMALL).unwrapped
+    env.reset(seed=0)
+    a = np.zeros(21, np.int64)
+    a[0] = 1
+    pad = np.flatnonzero(env.last_frame.mask == 0)
+    a[1 + pad] = 1
+    _, r, _, _, info = env.step(a)
+    assert info["executed_action"]["targets"] == []
+    assert info["rewards"]["no_target"] < 0
+
+
+def test_expert_labels_come_with_responses():
+    env = gym.make("LobbyGreeting-v0", overrides={"sensor.feature_dim": 32}).unwrapped
+    greeted = 0
+    for seed in range(3):
+        _, info = env.reset(seed=seed)
+        for _ in range(240):
+            _, _, _, trunc, info = env.step(info["expert_action"])
+            if info["executed_action"]["id"]:
+                greeted += 1
+                assert info["responses"], "an expert greeting always addresses someone"
+            if trunc:
+                break
+    assert greeted >= 3
+
+
+def test_render_rgb_array():
+    env = gym.make("LobbyGreeting-v0", overrides=SMALL, render_mode="rgb_array")
+    env.reset(seed=0)
+    img = env.render()
+    assert img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_make_vec(mode):
+    vec = gym.make_vec("LobbyGreeting-v0", num_envs=2, vectorization_mode=mode,
+                       overrides=SMALL)
+    obs, info = vec.reset(seed=0)
+    assert obs["features"].shape == (2, 10, 20, 32)
+    acts = np.stack([info["expert_action"][i] for i in range(2)])
+    obs, r, term, trunc, info = vec.step(acts)
+    assert r.shape == (2,)
+    vec.close()
+
+
+def test_sb3_subproc_vec_env():
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    # "module:id" makes the worker processes import (and so register) the envs package.
+    vec = make_vec_env("envs:LobbyGreeting-v0", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv,
+                       env_kwargs={"overrides": SMALL})
+    obs = vec.reset()
+    assert obs["mask"].shape == (2, 10, 20)
+    obs, r, done, infos = vec.step(np.zeros((2, 21), np.int64))
+    assert "expert_action" in infos[0]
+    vec.close()
+
+
+def test_registration_kwargs():
+    assert set(ENV_IDS) <= set(gym.registry)
+    env = gym.make("LobbyGreeting-BLobby-v0", history=3, overrides=SMALL)
+    obs, _ = env.reset(seed=0)
+    assert obs["features"].shape[0] == 3
+    assert env.unwrapped.cfg.name == "b_lobby"
+    assert envs.LobbyGreetingEnv is type(env.unwrapped)
