@@ -22,9 +22,10 @@ ALLOWED_WARNINGS = (
     "unconventional shape",
     # Features are unbounded appearance vectors; SB3 cannot normalise them and says so.
     "inf",
-    # `boxes` (N, M, 4) has the shape of a 4-channel image to SB3's heuristic; it is token
-    # geometry, read by TFVT's own extractor, never by a CNN.
+    # SB3 guesses that rank-3 Boxes are images (`boxes` (N, M, 4) looks like 4 channels,
+    # `features` (N, M, D) like D): they are tokens, read by TFVT's extractor, never by a CNN.
     "boxes is an image",
+    "features is an image",
     "minimal resolution for an image",
 )
 
