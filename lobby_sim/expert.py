@@ -119,7 +119,9 @@ class ScriptedExpert:
                     continue
                 if any(self._cooling(m, now) for m in members):
                     continue
-                targets = [m for m in members if m in visible_ids]
+                if not all(m in visible_ids for m in members):
+                    continue  # wait until the camera shows the whole party: greet them all
+                targets = members
                 category = "greet_group"
             elif intention == "approaching":
                 if not (SERVICE_ZONE[0] <= d <= SERVICE_ZONE[1]) or not facing[row]:

@@ -291,6 +291,8 @@ class Lost(Behaviour):
             ped.head_offset = 0.7 * math.sin(1.3 * self.timer)
             self.next_hesitation -= dt
             if self.next_hesitation <= 0:
+                if ped.goal is not None:
+                    self.route.insert(0, ped.goal)  # resume this leg after hesitating
                 self.stand(ped, None, "hesitate")
                 self.timer, self.scan_seconds = 0.0, float(rng.uniform(1.0, 2.5))
             elif ped.goal is not None and _reached(ped, ped.goal, 0.5):
@@ -455,7 +457,10 @@ class GroupMember(Behaviour):
             plan.paused_until = world.time + plan.pause_seconds
             return
         if ped.ped_id == plan.leader_id:
-            self.go(ped, exit_pt, self.resume_speed, "walk")
+            # Cohesion: the leader slows down for a mate who falls behind.
+            lag = max((_dist(m.position, ped.position) for m in mates), default=0.0)
+            slow = min(max(1.0 - (lag - 1.0) / 1.2, 0.25), 1.0)
+            self.go(ped, exit_pt, self.resume_speed * slow, "walk")
             return
         # Keep a slot beside the leader, perpendicular to the walking direction.
         heading = exit_pt - leader.position

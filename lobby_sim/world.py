@@ -271,7 +271,8 @@ class World:
     def photo_spot(self) -> np.ndarray:
         """A spot in front of the robot at the scenario's photo distance [m]."""
         lo, hi = self.cfg.lobby.photo_spot_distance
-        return self._spot_in_front(float(self.rng.uniform(lo + 0.2, hi - 0.2)), 0.5)
+        # Keep clear of the range ends: people stop up to half a metre short of their spot.
+        return self._spot_in_front(float(self.rng.uniform(lo + 0.5, hi - 0.6)), 0.5)
 
     def service_spot(self) -> np.ndarray:
         """A spot about 1 m in front of the robot [m]."""
@@ -506,7 +507,7 @@ class World:
             self._behaviour_tick(self._since_tick)
             self._since_tick = 0.0
         if self._since_steer == 0.0:
-            self._steer(dt)
+            self._steer(max(STEER_PERIOD, dt), dt)
         self.space.step(dt)
         self.time += dt
         self._since_steer += dt
@@ -620,7 +621,7 @@ class World:
         vel[self._native_to_ours] = data[:, 2:]
         return pos, vel
 
-    def _steer(self, dt: float) -> None:
+    def _steer(self, period: float, dt: float) -> None:
         """Social-force steering for everyone at once, handed to pymunk as velocities.
 
         Positions and velocities are complex numbers (x + iy) here: half the numpy calls of
@@ -648,9 +649,10 @@ class World:
             cos_phi = -(e.conj()[:, None] * nij).real  # > 0: j is in front of i
             acc += ((mag * (ANISOTROPY_W0 + ANISOTROPY_W1 * cos_phi)) * nij).sum(1)
         wall = self._walls(self._pos)
-        new = v + (acc + (wall[:, 0] + 1j * wall[:, 1])) * dt
+        new = v + (acc + (wall[:, 0] + 1j * wall[:, 1])) * period
         new *= np.minimum(1.0, self._cap / np.maximum(np.abs(new), 1e-9))
-        # The change of velocity goes in as a one-step force, not as a velocity: pymunk moves
+        # The change of velocity over the steering period goes in as a force over one physics
+        # step, not as a velocity: pymunk moves
         # bodies with their velocity *before* it solves contacts, so an overwritten velocity
         # would throw the contact impulses away and let people walk through each other.
         force = (new - v) * (PED_MASS / dt)
