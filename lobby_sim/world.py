@@ -36,7 +36,7 @@ from lobby_sim.snapshot import WorldSnapshot
 STATIC_CATEGORY = 0b01
 """pymunk shape-filter category of walls and obstacles (what blocks sight)."""
 
-ROUTE_PERIOD = 0.5
+ROUTE_PERIOD = 1.0
 """How often a pedestrian re-plans its way around obstacles [s]."""
 
 FORCED_EXIT_GRACE = 90.0
@@ -159,6 +159,9 @@ class World:
                                        cfg.pedestrians)
         self._since_tick = 0.0
         self._since_steer = 0.0
+        lob = cfg.lobby
+        self._room_centre = np.array((lob.width / 2, lob.depth / 2))
+        self._room_half = np.array((lob.width / 2 + 0.2, lob.depth / 2 + 0.2))
         self.peds: list[Pedestrian] = []
         self._rebuild_arrays()
         self._bodies: dict[int, Pedestrian] = {}
@@ -604,6 +607,9 @@ class World:
             self._head_off[i] = p.head_offset
         cfg = self.cfg.pedestrians
         self._cap = np.minimum(cfg.max_speed, 1.3 * self._speed + 0.3)
+        self._has_face = ~np.isnan(self._face)
+        self._has_look = ~np.isnan(self._look[:, 0])
+        self._any_look = bool(self._has_look.any())
         self._target_z = self._target[:, 0] + 1j * self._target[:, 1]
 
     def _read_bodies(self) -> None:
@@ -614,12 +620,10 @@ class World:
         """(P, 2) positions and velocities read from pymunk, in ``self.peds`` order."""
         buf = pymunk.batch.Buffer()
         pymunk.batch.get_space_bodies(self.space, _POS_VEL, buf)
-        data = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 4)[self._native_rows]
-        pos = np.empty((len(self.peds), 2))
-        vel = np.empty((len(self.peds), 2))
-        pos[self._native_to_ours] = data[:, :2]
-        vel[self._native_to_ours] = data[:, 2:]
-        return pos, vel
+        data = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 4)
+        state = np.empty((len(self.peds), 4))
+        state[self._native_to_ours] = data[self._native_rows]
+        return state[:, :2], state[:, 2:]
 
     def _steer(self, period: float, dt: float) -> None:
         """Social-force steering for everyone at once, handed to pymunk as velocities.
@@ -682,17 +686,20 @@ class World:
         speed = np.sqrt((vel * vel).sum(1))
         moving = speed > 0.25
         heading = np.arctan2(vel[:, 1], vel[:, 0])
-        target = np.where(moving, heading, np.where(np.isnan(self._face), self._body_yaw,
-                                                    self._face))
-        self._body_yaw = _turn_toward(self._body_yaw, target, cfg.body_turn_rate * dt)
-        look = self._look - self._pos
-        head_target = np.where(np.isnan(look[:, 0]), self._body_yaw + self._head_off,
-                               np.arctan2(look[:, 1], look[:, 0]))
+        standing = np.where(self._has_face, self._face, self._body_yaw)
+        self._body_yaw = _turn_toward(self._body_yaw, np.where(moving, heading, standing),
+                                      cfg.body_turn_rate * dt)
+        head_target = self._body_yaw + self._head_off
+        if self._any_look:
+            look = self._look - self._pos
+            head_target = np.where(self._has_look, np.arctan2(look[:, 1], look[:, 0]),
+                                   head_target)
         rel = np.minimum(np.maximum(_wrap(head_target - self._body_yaw), -1.4), 1.4)
         self._head_yaw = _turn_toward(self._head_yaw, self._body_yaw + rel,
                                       cfg.head_turn_rate * dt)
-        self._walked += np.where(moving, speed * dt, 0.0)
-        self._walk_time += np.where(moving, dt, 0.0)
+        step = moving * dt
+        self._walked += speed * step
+        self._walk_time += step
         if int(self.time + 1e-9) != int(self.time - dt + 1e-9):  # sample the heading at 1 Hz
             turned = moving & (np.abs(_wrap(heading - self._last_heading)) > HEADING_CHANGE)
             self._turns += turned
@@ -703,14 +710,16 @@ class World:
         if n == 0:
             return
         lob = self.cfg.lobby
+        max_stay = self.cfg.pedestrians.max_stay
+        # Cheap common case first: everyone inside and nobody overdue.
+        outside = np.abs(self._pos - self._room_centre).max(0) > self._room_half
+        if not outside.any() and self.time - self._entered.min() <= max_stay:
+            return
         x, y = self._pos[:, 0], self._pos[:, 1]
         outside = (x < -0.2) | (y < -0.2) | (x > lob.width + 0.2) | (y > lob.depth + 0.2)
         stay = self.time - self._entered
-        max_stay = self.cfg.pedestrians.max_stay
         forced = stay > max_stay + FORCED_EXIT_GRACE
         overdue = stay > max_stay
-        if not (outside.any() or forced.any() or overdue.any()):
-            return
         self._sync_to_peds()
         keep = []
         for i, p in enumerate(self.peds):
