@@ -1,0 +1,223 @@
+"""TFVT as a stable-baselines3 policy, and PPO fine-tuning on the simulated responses.
+
+The action distribution comes from TFVT's own heads (STYLE.md §2), not from SB3's linear head:
+
+* action id: p(NULL) = 1 - ŷ, p(a_k) = ŷ · softmax_k(φ(a_k)·o) for k >= 1; when the latest frame
+  shows no person there is nobody to greet and p(NULL) = 1;
+* targets: one Bernoulli per token slot from ĥ_i, only on valid person slots, and only counted
+  when an action is started (a NULL step has no targets).
+
+A value head on the pooled scene vector o is the critic. A behaviour-cloning checkpoint loads
+unchanged; the deterministic action is then exactly ``decide(..., mode="trigger_only",
+threshold=0.5, target_threshold=0.5, greedy=True)`` of the BC model.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.distributions import Distribution
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import Tensor, nn
+
+from policies.losses import tfvt_loss
+from policies.tfvt import TFVT, TFVTOutput
+
+LOG_ZERO = -1e9
+"""Log-probability used for impossible choices (finite, so entropies stay finite)."""
+
+
+class TFVTDistribution(Distribution):
+    """The joint distribution of (action id, target bits) built from TFVT's heads."""
+
+    def __init__(self, out: TFVTOutput):
+        super().__init__()
+        present = out.target_mask.any(1)
+        y = out.trigger_logit
+        log_go = torch.where(present, F.logsigmoid(y), torch.full_like(y, LOG_ZERO))
+        log_stay = torch.where(present, F.logsigmoid(-y), torch.zeros_like(y))
+        log_act = F.log_softmax(out.action_logits[:, 1:], dim=-1)
+        self.id_logp = torch.cat([log_stay[:, None], log_go[:, None] + log_act], dim=1)
+        self.target_logits = out.target_logits
+        self.target_mask = out.target_mask
+        self.trigger_prob = torch.sigmoid(y) * present
+        self.action_logits = out.action_logits
+
+    # SB3's Distribution interface -----------------------------------------------------
+    def proba_distribution_net(self, *args: Any, **kwargs: Any) -> nn.Module:  # noqa: D102
+        raise NotImplementedError("built from TFVT's heads")
+
+    def proba_distribution(self, *args: Any, **kwargs: Any) -> TFVTDistribution:  # noqa: D102
+        return self
+
+    def log_prob(self, actions: Tensor) -> Tensor:
+        """(B,) log-probability of (B, 1 + M) actions."""
+        a0 = actions[:, 0].long()
+        bits = actions[:, 1:].float()
+        lp = self.id_logp.gather(1, a0[:, None]).squeeze(1)
+        bern = -F.binary_cross_entropy_with_logits(self.target_logits, bits, reduction="none")
+        lp_bits = (bern * self.target_mask).sum(1)
+        return lp + (a0 != 0).float() * lp_bits
+
+    def entropy(self) -> Tensor:
+        """(B,) entropy of the id plus the expected entropy of the targets."""
+        p = self.id_logp.exp()
+        h_id = -(p * self.id_logp).sum(1)
+        q = torch.sigmoid(self.target_logits)
+        h_bits = F.binary_cross_entropy_with_logits(self.target_logits, q, reduction="none")
+        return h_id + (1.0 - p[:, 0]) * (h_bits * self.target_mask).sum(1)
+
+    def _targets(self, bits: Tensor, a0: Tensor) -> Tensor:
+        bits = bits & self.target_mask
+        return bits & (a0 != 0)[:, None]
+
+    def sample(self) -> Tensor:
+        """(B, 1 + M) sampled actions."""
+        a0 = torch.distributions.Categorical(logits=self.id_logp).sample()
+        bits = torch.rand_like(self.target_logits) < torch.sigmoid(self.target_logits)
+        return torch.cat([a0[:, None], self._targets(bits, a0).long()], dim=1)
+
+    def mode(self) -> Tensor:
+        """The hierarchical mode: trigger iff ŷ >= 0.5, then the likeliest action and targets."""
+        trig = self.trigger_prob >= 0.5
+        a0 = torch.where(trig, self.action_logits[:, 1:].argmax(1) + 1, torch.zeros_like(
+            self.trigger_prob, dtype=torch.long))
+        bits = (torch.sigmoid(self.target_logits) >= 0.5) & self.target_mask
+        none = ~bits.any(1)
+        best = self.target_logits.masked_fill(~self.target_mask, -torch.inf).argmax(1)
+        fallback = F.one_hot(best, bits.shape[1]).bool() & self.target_mask
+        bits = torch.where(none[:, None], fallback, bits)
+        return torch.cat([a0[:, None], self._targets(bits, a0).long()], dim=1)
+
+    def actions_from_params(self, *args: Any, deterministic: bool = False, **kw: Any) -> Tensor:  # noqa: D102
+        return self.get_actions(deterministic=deterministic)
+
+    def log_prob_from_params(self, *args: Any, **kwargs: Any):  # noqa: D102
+        actions = self.sample()
+        return actions, self.log_prob(actions)
+
+
+class PassThrough(BaseFeaturesExtractor):
+    """SB3 wants a features extractor; TFVT reads the Dict observation itself."""
+
+    def __init__(self, observation_space: gym.spaces.Dict):
+        super().__init__(observation_space, features_dim=1)
+
+    def forward(self, observations: dict[str, Tensor]) -> dict[str, Tensor]:  # noqa: D102
+        return observations
+
+
+class TFVTActorCriticPolicy(ActorCriticPolicy):
+    """An SB3 actor-critic whose actor is TFVT and whose critic is a head on o.
+
+    Args:
+        observation_space: the env's Dict space.
+        action_space: the env's MultiDiscrete space.
+        lr_schedule: SB3's learning-rate schedule.
+        bc_checkpoint: path of a TFVT checkpoint (``TFVT.save_checkpoint``) to start from.
+        trim: TFVT's padding trimming mode.
+        **kwargs: passed to ``ActorCriticPolicy``.
+    """
+
+    def __init__(self, observation_space, action_space, lr_schedule, bc_checkpoint: str = "",
+                 trim: bool | str = True, **kwargs: Any):
+        if not bc_checkpoint:
+            raise ValueError("bc_checkpoint: expected the path of a TFVT checkpoint")
+        self.bc_checkpoint = bc_checkpoint
+        self.trim = trim
+        kwargs["features_extractor_class"] = PassThrough
+        kwargs["ortho_init"] = False  # keep the BC weights as they are
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+
+    def _build(self, lr_schedule) -> None:
+        self.tfvt = TFVT.from_checkpoint(self.bc_checkpoint)
+        self.value_head = nn.Linear(self.tfvt.config.d_model, 1)
+        nn.init.zeros_(self.value_head.weight)
+        nn.init.zeros_(self.value_head.bias)
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1),
+                                              **self.optimizer_kwargs)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(bc_checkpoint=self.bc_checkpoint, trim=self.trim)
+        return data
+
+    @staticmethod
+    def _obs(obs: dict[str, Tensor]) -> dict[str, Tensor]:
+        # SB3 hands Box observations over as float tensors: restore the integer/bool keys.
+        return {"features": obs["features"].float(), "boxes": obs["boxes"].float(),
+                "classes": obs["classes"].long(), "mask": obs["mask"] > 0.5}
+
+    def _run(self, obs: dict[str, Tensor]) -> tuple[TFVTDistribution, Tensor]:
+        out = self.tfvt(self._obs(obs), trim=self.trim)
+        return TFVTDistribution(out), self.value_head(out.pooled)
+
+    def forward(self, obs, deterministic: bool = False):  # noqa: D102
+        dist, values = self._run(obs)
+        actions = dist.get_actions(deterministic=deterministic)
+        return actions, values, dist.log_prob(actions)
+
+    def evaluate_actions(self, obs, actions):  # noqa: D102
+        dist, values = self._run(obs)
+        return values, dist.log_prob(actions), dist.entropy()
+
+    def get_distribution(self, obs) -> TFVTDistribution:  # noqa: D102
+        return self._run(obs)[0]
+
+    def predict_values(self, obs) -> Tensor:  # noqa: D102
+        return self._run(obs)[1]
+
+    def _predict(self, observation, deterministic: bool = False) -> Tensor:
+        return self.get_distribution(observation).get_actions(deterministic=deterministic)
+
+
+class BCAnchor(BaseCallback):
+    """Keeps PPO near behaviour cloning: after each rollout, ``steps`` gradient steps of
+    ``coef`` x the BC loss (eq. 8) on the rollout's observations, labelled by the expert
+    (``info["expert_action"]``). ``coef=0`` disables it."""
+
+    def __init__(self, coef: float, steps: int = 2, batch_size: int = 64):
+        super().__init__()
+        self.coef, self.steps, self.batch_size = coef, steps, batch_size
+        self._labels: list[np.ndarray] = []
+
+    def _on_rollout_start(self) -> None:
+        self._labels = []
+
+    def _on_step(self) -> bool:
+        self._labels.append(np.stack([i["expert_action"] for i in self.locals["infos"]]))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.coef <= 0 or not self._labels:
+            return
+        buf = self.model.rollout_buffer
+        labels = np.stack(self._labels)  # (T, E, 1 + M): the label of the obs *after* step t
+        # The rollout buffer holds the obs *before* each step: pair obs t+1 with label t.
+        t_max = labels.shape[0] - 1
+        if t_max < 1:
+            return
+        policy: TFVTActorCriticPolicy = self.model.policy
+        rng = np.random.default_rng(self.num_timesteps)
+        # After an auto-reset the next stored obs is a new episode's first: not this label's.
+        t_idx, e_idx = np.nonzero(buf.episode_starts[1:t_max + 1] < 0.5)
+        if t_idx.size == 0:
+            return
+        for _ in range(self.steps):
+            pick = rng.integers(0, t_idx.size, self.batch_size)
+            idx, env = t_idx[pick], e_idx[pick]
+            obs = {k: torch.as_tensor(v[idx + 1, env]) for k, v in buf.observations.items()}
+            lab = torch.as_tensor(labels[idx, env])
+            out = policy.tfvt(policy._obs(obs), trim=policy.trim)
+            target = {"trigger": (lab[:, 0] > 0).float(), "action": lab[:, 0].long(),
+                      "targets": lab[:, 1:].float()}
+            loss, _ = tfvt_loss(out, target)
+            policy.optimizer.zero_grad()
+            (self.coef * loss).backward()
+            policy.optimizer.step()
