@@ -33,7 +33,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -83,19 +83,20 @@ VIDEO_SIZE = (64, 36)
 """(width, height) of the stored camera rendering [px]."""
 
 
-def record_episode(env, seed: int, policy: str = "expert", video: bool = False
+def record_episode(env, seed: int, policy: str | Callable = "expert", video: bool = False
                    ) -> dict[str, np.ndarray]:
     """Run one episode and return the shard arrays (see the module docstring).
 
     Args:
         env: an (unwrapped) ``LobbyGreetingEnv``.
         seed: the episode seed (``reset(seed=seed)``).
-        policy: "expert" (the expert acts) or "random" (uniform random actions; labels are
-            still the expert's).
+        policy: "expert" (the expert acts), "random" (random actions now and then), or a
+            callable ``(obs, info) -> action`` (e.g. a learner, for DAgger); labels are always
+            the expert's.
         video: also render the camera view at :data:`VIDEO_SIZE` every step.
     """
-    if policy not in ("expert", "random"):
-        raise ValueError(f"policy: expected 'expert' or 'random', got {policy!r}")
+    if not callable(policy) and policy not in ("expert", "random"):
+        raise ValueError(f"policy: expected 'expert', 'random' or a callable, got {policy!r}")
     obs, info = env.reset(seed=seed)
     action_rng = np.random.default_rng([seed, 7])
     m = env.cfg.sensor.max_tokens
@@ -125,7 +126,9 @@ def record_episode(env, seed: int, policy: str = "expert", video: bool = False
             [intent_index.get(info["intentions"][k], -1) for k in valid], np.int8))
         offsets.append(offsets[-1] + len(valid))
         expert = info["expert_action"]
-        if policy == "expert":
+        if callable(policy):
+            act = np.asarray(policy(obs, info), np.int64)
+        elif policy == "expert":
             act = expert
         else:
             act = np.zeros(1 + m, np.int64)
@@ -184,6 +187,9 @@ def write_shard(root: Path, seed: int, arrays: dict[str, np.ndarray]) -> dict[st
 
 def _generate_one(args: tuple) -> dict[str, Any]:
     root, seed, policy, env_kwargs, video = args
+    if env_kwargs.get("_env") is not None:  # in-process: reuse the caller's env
+        env = env_kwargs["_env"]
+        return write_shard(Path(root), seed, record_episode(env, seed, policy, video))
     import gymnasium as gym
 
     import envs  # noqa: F401  (registers the ids in a worker process)
@@ -228,6 +234,10 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
     t0 = time.perf_counter()
     jobs = [(str(root), s, policy, env_kwargs, video) for s in todo]
     bar = _progress(len(seeds), "generate", progress, initial=len(done))
+    if callable(policy):
+        if workers > 1:
+            raise ValueError("workers: a callable policy runs in this process only (workers=1)")
+        jobs = [(j[0], j[1], j[2], {**env_kwargs, "_env": env}, j[4]) for j in jobs]
     if workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
 
@@ -251,7 +261,7 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
         "scenario": scenario,
         "config": to_dict(env.cfg),
         "history": history,
-        "policy": policy,
+        "policy": policy if isinstance(policy, str) else getattr(policy, "name", "callable"),
         "video": video,
         "seeds": seeds,
         "max_tokens": env.cfg.sensor.max_tokens,

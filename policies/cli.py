@@ -101,6 +101,71 @@ def cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+
+# ------------------------------------------------------------------------------------------
+# train-bc / evaluate
+
+
+def cmd_train_bc(args: argparse.Namespace) -> int:
+    """Behaviour-clone TFVT on one or more datasets (optionally with DAgger rounds)."""
+    from policies.finetune import dagger
+    from policies.offline import train_run
+
+    kwargs = dict(preset=args.preset, ablate=args.ablate, history=args.history,
+                  batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device,
+                  command=" ".join(sys.argv))
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise CliError("--device cuda: no CUDA device is available here")
+    if args.dagger:
+        m = dagger(args.data, args.out, args.dagger, args.scenario, epochs=args.epochs, **kwargs)
+    else:
+        m = train_run(args.data, args.out, epochs=args.epochs, resume=args.resume, **kwargs)
+    print(f"{args.out}: best epoch {m['best_epoch']}, validation trigger AP "
+          f"{m['best_val_trigger_ap']:.3f}, {m['wall_seconds']:.0f} s")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Offline metrics (Table I) of a BC run on a test dataset."""
+    from policies.offline import evaluate_run, format_report
+
+    res = evaluate_run(args.run, args.data)
+    print(format_report(res, args.run, args.data))
+    return 0
+
+
+# ------------------------------------------------------------------------------------------
+# finetune / evaluate-online
+
+
+def cmd_finetune(args: argparse.Namespace) -> int:
+    """PPO fine-tuning from a BC run."""
+    from policies.finetune import finetune
+
+    m = finetune(args.run, args.scenario, args.steps, args.envs, args.out, seed=args.seed,
+                 overrides=_overrides(args.set), bc_coef=args.bc_coef, n_steps=args.n_steps,
+                 lr=args.lr, resume=args.resume, command=" ".join(sys.argv))
+    print(f"{args.out}: {m['steps']} steps in {m['wall_seconds']:.0f} s "
+          f"({m['steps_per_second']:.1f} steps/s)")
+    return 0
+
+
+def cmd_evaluate_online(args: argparse.Namespace) -> int:
+    """The simulated user study: policies on the same seeded episodes."""
+    from policies.online import evaluate_online
+
+    _, table = evaluate_online(args.policy, args.scenario, args.episodes, args.seed,
+                               out_dir=args.out, overrides=_overrides(args.set),
+                               threshold=args.threshold)
+    print(table)
+    if args.out:
+        print(f"\nwritten: {args.out}/online.md, online.png, online.json")
+    return 0
+
+
 # ------------------------------------------------------------------------------------------
 # bench
 
@@ -149,6 +214,52 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", action="store_true",
                    help="also store low-resolution camera renderings (video baseline)")
     p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("train-bc", help="behaviour-clone TFVT on datasets")
+    p.add_argument("--data", nargs="+", required=True, help="dataset directories")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
+    p.add_argument("--ablate", nargs="*", default=[], choices=("visual", "position", "class"))
+    p.add_argument("--history", type=int, default=10, help="frames per window (1 = single frame)")
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
+    p.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
+                   help="DAgger rounds: roll out, relabel with the expert, aggregate, retrain")
+    p.add_argument("--scenario", default="a_lobby", help="scenario of the DAgger rollouts")
+    p.set_defaults(func=cmd_train_bc)
+
+    p = sub.add_parser("evaluate", help="offline metrics (Table I) of a run on test data")
+    p.add_argument("--run", required=True)
+    p.add_argument("--data", required=True)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("finetune", help="PPO fine-tuning from a train-bc run")
+    p.add_argument("--run", required=True, help="the train-bc run to start from")
+    _scenario_arg(p)
+    p.add_argument("--steps", type=int, required=True, help="environment steps")
+    p.add_argument("--envs", type=int, default=2, help="SubprocVecEnv workers")
+    p.add_argument("--out", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--bc-coef", type=float, default=0.0,
+                   help="weight of a BC term that keeps the policy near the expert")
+    p.add_argument("--n-steps", type=int, default=128, help="PPO rollout length per env")
+    p.add_argument("--lr", type=float, default=1e-5)
+    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    p.set_defaults(func=cmd_finetune)
+
+    p = sub.add_parser("evaluate-online", help="simulated user study of policies")
+    p.add_argument("--policy", nargs="+", required=True,
+                   help="expert, reactive, random, or run directories")
+    _scenario_arg(p)
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=50_000, help="first episode seed (held out)")
+    p.add_argument("--threshold", type=float, default=0.5, help="TFVT trigger threshold H")
+    p.add_argument("--out", default=None, help="directory for online.md / .png / .json")
+    p.set_defaults(func=cmd_evaluate_online)
 
     p = sub.add_parser("bench", help="print benchmark tables")
     p.add_argument("what", nargs="?", default="all",
