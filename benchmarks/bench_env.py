@@ -21,8 +21,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import envs  # noqa: E402,F401
 from _common import baseline_ops_per_second, best_rate  # noqa: E402
+
+import envs  # noqa: E402,F401
 
 
 def env_kwargs(n: int) -> dict:

@@ -446,9 +446,11 @@ class SampleIndex:
 
 def sample_index(ds: EpisodeDataset, shards: Iterable[int] | None = None,
                  margin: float = NEGATIVE_MARGIN) -> SampleIndex:
-    """Positives at expert trigger steps; negatives at steps at least ``margin`` seconds away
-    from every trigger and outside interactions (the robot not busy), as the paper filtered
-    out in-interaction segments."""
+    """Positives at expert trigger steps; negatives far from every trigger.
+
+    Negatives are steps at least ``margin`` seconds away from every trigger and outside
+    interactions (the robot not busy), as the paper filtered out in-interaction segments.
+    """
     pos, neg = [], []
     for i in (range(len(ds.shards)) if shards is None else shards):
         sh = ds.shards[i]

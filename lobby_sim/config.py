@@ -351,19 +351,21 @@ def validate(cfg: ScenarioConfig) -> None:
             _fail(f"lobby.obstacles[{i}].size", "positive sizes", o.size)
     for i, poi in enumerate(lob.points_of_interest):
         if not _inside_room(lob, poi.position, 0.2):
-            _fail(f"lobby.points_of_interest[{i}].position", "a point inside the lobby", poi.position)
+            _fail(f"lobby.points_of_interest[{i}].position", "a point inside the lobby",
+                  poi.position)
     x1, y1, x2, y2 = lob.waiting_area
     if not (x1 < x2 and y1 < y2) or not _inside_room(lob, (x1, y1), 0) or not _inside_room(
         lob, (x2, y2), 0
     ):
-        _fail("lobby.waiting_area", "(x1, y1, x2, y2) with x1<x2, y1<y2 inside the lobby", (x1, y1, x2, y2))
+        _fail("lobby.waiting_area", "(x1, y1, x2, y2) with x1<x2, y1<y2 inside the lobby",
+              (x1, y1, x2, y2))
     lo, hi = lob.photo_spot_distance
     if not 0.5 <= lo < hi:
         _fail("lobby.photo_spot_distance", "(min, max) with 0.5 <= min < max [m]", (lo, hi))
 
     if not _inside_room(lob, rob.position, rob.radius):
         _fail("robot.position", f"a point at least {rob.radius} m inside the walls", rob.position)
-    for i, o in enumerate(lob.obstacles):
+    for o in lob.obstacles:
         if _distance_to_obstacle(o, rob.position) < rob.radius:
             _fail("robot.position", f"a point outside obstacle {o.name!r}", rob.position)
     if not 0 < rob.head_yaw_limit <= math.pi:
@@ -394,7 +396,8 @@ def validate(cfg: ScenarioConfig) -> None:
         if getattr(ped, name) <= 0:
             _fail(f"pedestrians.{name}", "a positive value", getattr(ped, name))
     if not 0.3 < ped.preferred_speed[0] < ped.max_speed or ped.preferred_speed[1] < 0:
-        _fail("pedestrians.preferred_speed", "(mean, std) with 0.3 < mean < max_speed", ped.preferred_speed)
+        _fail("pedestrians.preferred_speed", "(mean, std) with 0.3 < mean < max_speed",
+              ped.preferred_speed)
 
     sen = cfg.sensor
     for name in ("image_width", "image_height", "feature_dim", "max_tokens"):

@@ -66,7 +66,8 @@ def salutation_fit(salutation: str, gender: str, age_group: str, group_size: int
         return 0.0 if group_size > 1 else 0.2
     if age_group == "child":
         return 0.3
-    wrong = (salutation == "sir" and gender == "female") or (salutation == "miss" and gender == "male")
+    wrong = (salutation == "sir" and gender == "female") or (
+        salutation == "miss" and gender == "male")
     return 0.9 if wrong else 0.0
 
 

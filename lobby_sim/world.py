@@ -26,7 +26,6 @@ from lobby_sim.pedestrians import (
     Pedestrian,
     carried_objects,
     sample_attributes,
-    social_forces,
     turn_toward,
     wall_force_field,
     wrap_angle,
@@ -263,7 +262,8 @@ class World:
     def random_waiting_spot(self) -> np.ndarray:
         """A random spot in the waiting area [m]."""
         x1, y1, x2, y2 = self.cfg.lobby.waiting_area
-        return np.array((self.rng.uniform(x1 + 0.3, x2 - 0.3), self.rng.uniform(y1 + 0.3, y2 - 0.3)))
+        return np.array((self.rng.uniform(x1 + 0.3, x2 - 0.3),
+                         self.rng.uniform(y1 + 0.3, y2 - 0.3)))
 
     def _spot_in_front(self, dist: float, spread: float) -> np.ndarray:
         ang = self.robot.yaw + float(self.rng.uniform(-spread, spread))
@@ -450,8 +450,9 @@ class World:
         n, _ = self._portal_frame(portal)
         members = []
         for k, s in enumerate(spots):
-            members.append(self._add_pedestrian(intention, s, math.atan2(n[1], n[0]), group_id,
-                                                portal.name, exit_name, child_ok=size > 1 and k > 0))
+            members.append(self._add_pedestrian(
+                intention, s, math.atan2(n[1], n[0]), group_id, portal.name, exit_name,
+                child_ok=size > 1 and k > 0))
         if intention == "group":
             plan = GroupPlan(group_id, members[0].ped_id, rng)
             self._plans[group_id] = plan

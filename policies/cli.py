@@ -8,7 +8,6 @@ Bad input exits non-zero with a one-line reason.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections import defaultdict
 from collections.abc import Sequence
@@ -167,6 +166,40 @@ def cmd_evaluate_online(args: argparse.Namespace) -> int:
 
 
 # ------------------------------------------------------------------------------------------
+# table1 / visualize / demo
+
+
+def cmd_table1(args: argparse.Namespace) -> int:
+    """Regenerate the paper's Table I in simulation."""
+    from policies.table1 import run_table1
+
+    r = run_table1(args.out, args.scale, seed=args.seed, video=not args.no_video)
+    print(r["text"])
+    print(f"written: {args.out}/table1.md, table1.json")
+    return 0
+
+
+def cmd_visualize(args: argparse.Namespace) -> int:
+    """Record a policy acting in the lobby to a rerun file."""
+    from policies.visualize import visualize
+
+    r = visualize(args.scenario, args.policy, args.seconds, args.seed, args.out,
+                  spawn=args.spawn, overrides=_overrides(args.set))
+    print(f"{r['path']}: {r['steps']} decisions, {r['greetings']} actions; "
+          f"open with: rerun {r['path']}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The main job end to end on a small default."""
+    from policies.demo import run_demo
+
+    report = run_demo(args.out, scale=args.scale)
+    print(f"\n{report}: done; open the recording with: rerun {Path(args.out) / 'demo.rrd'}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------
 # bench
 
 
@@ -260,6 +293,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threshold", type=float, default=0.5, help="TFVT trigger threshold H")
     p.add_argument("--out", default=None, help="directory for online.md / .png / .json")
     p.set_defaults(func=cmd_evaluate_online)
+
+    p = sub.add_parser("table1", help="the paper's Table I, regenerated in simulation")
+    p.add_argument("--scale", choices=("tiny", "small", "paper"), default="small")
+    p.add_argument("--out", default="table1_out")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-video", action="store_true", help="skip the video baseline")
+    p.set_defaults(func=cmd_table1)
+
+    p = sub.add_parser("visualize", help="record a policy in the lobby to rerun (.rrd)")
+    _scenario_arg(p)
+    p.add_argument("--policy", default="expert", help="expert, reactive, random or a run dir")
+    p.add_argument("--seconds", type=float, default=60.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="lobby.rrd")
+    p.add_argument("--spawn", action="store_true", help="also open a rerun viewer")
+    p.set_defaults(func=cmd_visualize)
+
+    p = sub.add_parser("demo", help="generate, behaviour-clone, evaluate, user study, record")
+    p.add_argument("--out", default="demo_out")
+    p.add_argument("--scale", choices=("tiny", "small"), default="tiny")
+    p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("bench", help="print benchmark tables")
     p.add_argument("what", nargs="?", default="all",

@@ -139,8 +139,10 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
 def dagger(data: list[str], out: str | os.PathLike[str], rounds: int, scenario: str,
            episodes_per_round: int = 10, seed: int = 10_000, epochs: int = 5,
            progress: bool = True, command: str = "", **train_kwargs: Any) -> dict[str, Any]:
-    """DAgger: train BC, then ``rounds`` x (roll out the learner, relabel with the expert,
-    aggregate, retrain). Each round's data lands in ``OUT/dagger_<r>`` (a normal dataset)."""
+    """DAgger: train BC, then repeat: roll out, relabel with the expert, aggregate, retrain.
+
+    ``rounds`` rounds; each round's data lands in ``OUT/dagger_<r>`` (a normal dataset).
+    """
     import gymnasium as gym
 
     import envs  # noqa: F401

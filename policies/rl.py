@@ -178,9 +178,12 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
 
 
 class BCAnchor(BaseCallback):
-    """Keeps PPO near behaviour cloning: after each rollout, ``steps`` gradient steps of
-    ``coef`` x the BC loss (eq. 8) on the rollout's observations, labelled by the expert
-    (``info["expert_action"]``). ``coef=0`` disables it."""
+    """Keeps PPO near behaviour cloning with a BC term.
+
+    After each rollout, ``steps`` gradient steps of ``coef`` x the BC loss (eq. 8) on the
+    rollout's observations, labelled by the expert (``info["expert_action"]``). ``coef=0``
+    disables it.
+    """
 
     def __init__(self, coef: float, steps: int = 2, batch_size: int = 64):
         super().__init__()

@@ -73,6 +73,9 @@ class Scale:
 
 
 SCALES = {
+    # For tests of the whole pipeline: seconds, meaningless numbers.
+    "micro": Scale(train_episodes=3, test_episodes=2, epochs=1, video_epochs=1, feature_dim=32,
+                   workers=1),
     # The demo's scale: minutes, to show the pipeline end to end (numbers are noisy).
     "tiny": Scale(train_episodes=10, test_episodes=4, epochs=3, video_epochs=2, feature_dim=128),
     # Under an hour on 2 CPU cores.

@@ -18,8 +18,10 @@ from policies.video_baseline import load_video_baseline, train_video_baseline, v
 
 def video_baseline_rows(out: Path, data: dict[str, dict[str, Path]], scale, seed: int,
                         progress: bool) -> tuple[dict, dict]:
-    """Train the video baseline per lobby (it sees only its lobby's clips), threshold at max F1
-    on validation episodes, and score the held-out test episodes.
+    """Train, threshold and score the video baseline for each lobby.
+
+    It is trained per lobby (it sees only its lobby's clips), thresholded at max F1 on
+    validation episodes, and scored on the held-out test episodes.
 
     Returns:
         ``({("R(2+1)D-style", "-"): {lobby: metrics}}, details)``.
