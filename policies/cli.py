@@ -290,7 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_arg(p)
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=50_000, help="first episode seed (held out)")
-    p.add_argument("--threshold", type=float, default=0.5, help="TFVT trigger threshold H")
+    p.add_argument("--threshold", type=float, default=None,
+                   help="TFVT trigger threshold H (default: the run's validation max-F1 one)")
     p.add_argument("--out", default=None, help="directory for online.md / .png / .json")
     p.set_defaults(func=cmd_evaluate_online)
 

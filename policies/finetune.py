@@ -94,6 +94,8 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     dim = TFVT.from_checkpoint(init).config.feature_dim
     overrides = {**(overrides or {}), "sensor.feature_dim": dim}
     set_random_seed(seed)
+    # The env workers take the other core; a second torch thread would only wait on it.
+    torch.set_num_threads(1)
     vec = make_vec(scenario, n_envs, seed, overrides)
     ckpt_dir = out / "checkpoints"
     latest = _latest_checkpoint(ckpt_dir) if resume else None

@@ -35,6 +35,9 @@ from policies.metrics import (
 )
 from policies.tfvt import TFVT, TFVTConfig
 
+ACTOR_TOP_K = 5
+"""k of the actor's top-k weighted sampling (the public code's default)."""
+
 ABLATIONS = {"visual": "use_visual", "position": "use_position", "class": "use_class"}
 """``--ablate`` names and the TFVTConfig switch each turns off."""
 
@@ -144,6 +147,8 @@ def score_steps(model: TFVT, ds: EpisodeDataset, shards: Sequence[int], batch_si
     from tqdm import tqdm
 
     model.eval()
+    # The actor's pick is top-k weighted sampling, as the paper's inference (seeded here).
+    gen = torch.Generator().manual_seed(0)
     data = AllSteps(ds, shards, model.config.history)
     loader = DataLoader(data, batch_size=batch_size, shuffle=False, collate_fn=collate)
     trig, actor, arg_all, arg_act = [], [], [], []
@@ -152,11 +157,13 @@ def score_steps(model: TFVT, ds: EpisodeDataset, shards: Sequence[int], batch_si
         p = torch.softmax(out.action_logits, dim=-1)
         trig.append(torch.sigmoid(out.trigger_logit).numpy())
         actor.append((1.0 - p[:, 0]).numpy())
-        arg_all.append(p.argmax(-1).numpy())
+        top_p, top_i = p.topk(ACTOR_TOP_K, dim=-1)
+        pick = torch.multinomial(top_p / top_p.sum(-1, keepdim=True), 1, generator=gen)
+        arg_all.append(top_i.gather(1, pick).squeeze(1).numpy())
         arg_act.append((p[:, 1:].argmax(-1) + 1).numpy())
     items = np.asarray(data.items, np.int64).reshape(-1, 2)
     return {"items": items, "trigger": np.concatenate(trig), "actor": np.concatenate(actor),
-            "argmax_all": np.concatenate(arg_all), "argmax_action": np.concatenate(arg_act)}
+            "actor_pick": np.concatenate(arg_all), "argmax_action": np.concatenate(arg_act)}
 
 
 def _subset(scores: dict[str, np.ndarray], pairs: np.ndarray) -> np.ndarray:
@@ -191,7 +198,7 @@ def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
     p, r, f = precision_recall_f1(trig, y, threshold)
     res["trigger_only"] = {"precision": p, "recall": r, "f1": f,
                            "ap": average_precision(trig, y), "ar": average_recall(trig, y)}
-    actor_pred = scores["argmax_all"][rows] != 0
+    actor_pred = scores["actor_pick"][rows] != 0
     p, r, f = precision_recall_f1(actor_pred.astype(float), y, 0.5)
     res["actor_only"] = {"precision": p, "recall": r, "f1": f}
     both = ((trig >= threshold) & actor_pred).astype(float)
@@ -250,7 +257,15 @@ def evaluate_run(run: str | os.PathLike[str], data: str | os.PathLike[str],
     if ds.feature_dim != model.config.feature_dim:
         raise ValueError(f"--data {data}: features are {ds.feature_dim}-d, the model expects "
                          f"{model.config.feature_dim}")
-    threshold = validation_threshold(model, manifest)
+    # The threshold depends on the run alone: computed once, kept beside the checkpoint.
+    cache = run / "val_threshold.json"
+    best_mtime = (run / "best.pt").stat().st_mtime
+    cached = json.loads(cache.read_text()) if cache.is_file() else {}
+    if cached.get("best_mtime") == best_mtime:
+        threshold = cached["threshold"]
+    else:
+        threshold = validation_threshold(model, manifest)
+        _write_json(cache, {"threshold": threshold, "best_mtime": best_mtime})
     scores = score_steps(model, ds, range(len(ds.shards)), progress=progress)
     res = offline_metrics(scores, ds, threshold)
     if write:

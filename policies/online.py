@@ -36,7 +36,12 @@ Policy = Callable[[Any, dict], np.ndarray]
 BUILTIN = ("expert", "reactive", "random")
 
 
-def make_policy(name: str, env, seed: int, threshold: float = 0.5, device: str = "cpu"
+INFERENCE_THREADS = 1
+"""torch threads for batch-1 decisions: at this size a second thread buys nothing, and when
+the other core is busy OpenMP's waiting makes a decision 20x slower (17 ms vs 400 ms seen)."""
+
+
+def make_policy(name: str, env, seed: int, threshold: float | None = None, device: str = "cpu"
                 ) -> tuple[Policy, Callable[[], None]]:
     """A policy by name (expert, reactive, random) or run directory; plus its reset hook."""
     lib, m = env.library, env.cfg.sensor.max_tokens
@@ -58,7 +63,14 @@ def make_policy(name: str, env, seed: int, threshold: float = 0.5, device: str =
         return (lambda e, info: pol.act(e.last_snapshot, e.last_frame.person_ids,
                                         e.last_frame.classes)), pol.reset
     model = load_run_model(name, device)
+    import torch
+
+    if threshold is None:
+        threshold = run_threshold(name)
+
     from policies.inference import decide
+
+    torch.set_num_threads(INFERENCE_THREADS)
 
     def tfvt_policy(e, info):
         obs = e._obs()
@@ -66,6 +78,16 @@ def make_policy(name: str, env, seed: int, threshold: float = 0.5, device: str =
                       target_threshold=0.5, greedy=True)
 
     return tfvt_policy, (lambda: None)
+
+
+def run_threshold(run: str | os.PathLike[str]) -> float:
+    """A run's own operating point, else 0.5.
+
+    That is the max-F1 threshold on the run's validation data, which ``evaluate`` computes.
+    """
+    cache = Path(run) / "val_threshold.json"
+    value = json.loads(cache.read_text()).get("threshold") if cache.is_file() else None
+    return 0.5 if value is None else float(value)
 
 
 def load_run_model(run: str | os.PathLike[str], device: str = "cpu"):
@@ -81,11 +103,15 @@ def load_run_model(run: str | os.PathLike[str], device: str = "cpu"):
 
 
 def run_episodes(policy_name: str, scenario: str, episodes: int, seed: int,
-                 overrides: dict | None = None, threshold: float = 0.5, progress: bool = False
+                 overrides: dict | None = None, threshold: float | None = None,
+                 progress: bool = False
                  ) -> list[dict[str, Any]]:
     """Run a policy on ``episodes`` seeded episodes; per-episode counts."""
     from tqdm import tqdm
 
+    overrides = dict(overrides or {})
+    if policy_name not in BUILTIN:  # the sensor must give the model its feature size
+        overrides["sensor.feature_dim"] = load_run_model(policy_name).config.feature_dim
     env = gym.make("LobbyGreeting-v0", scenario=scenario, overrides=overrides).unwrapped
     policy, reset_hook = make_policy(policy_name, env, seed, threshold)
     out = []
@@ -209,7 +235,7 @@ def bar_chart(results: dict[str, dict[str, tuple]], path: str | os.PathLike[str]
 
 def evaluate_online(policies: list[str], scenario: str, episodes: int, seed: int,
                     out_dir: str | os.PathLike[str] | None = None,
-                    overrides: dict | None = None, threshold: float = 0.5,
+                    overrides: dict | None = None, threshold: float | None = None,
                     progress: bool = True) -> tuple[dict[str, dict[str, tuple]], str]:
     """Run each policy on the same seeded episodes; write table, chart and raw results."""
     results, raw = {}, {}

@@ -11,12 +11,13 @@ import torch
 
 import envs  # noqa: F401
 from envs.wrappers import RerunRecorder
-from policies.online import BUILTIN, load_run_model, make_policy
+from policies.online import BUILTIN, load_run_model, make_policy, run_threshold
 
 
 def visualize(scenario: str, policy: str, seconds: float, seed: int,
               out: str | os.PathLike[str], spawn: bool = False,
-              overrides: dict[str, Any] | None = None, threshold: float = 0.5) -> dict[str, Any]:
+              overrides: dict[str, Any] | None = None, threshold: float | None = None
+              ) -> dict[str, Any]:
     """Run ``policy`` for ``seconds`` of simulated time and write the recording to ``out``.
 
     With a TFVT run as the policy, the trigger probability (beside its threshold) and each
@@ -30,6 +31,7 @@ def visualize(scenario: str, policy: str, seconds: float, seed: int,
     overrides = dict(overrides or {})
     if policy not in BUILTIN:
         model = load_run_model(policy)
+        threshold = run_threshold(policy) if threshold is None else threshold
         overrides["sensor.feature_dim"] = model.config.feature_dim
     env = RerunRecorder(gym.make("LobbyGreeting-v0", scenario=scenario, overrides=overrides),
                         out, spawn=spawn)

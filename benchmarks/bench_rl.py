@@ -1,0 +1,102 @@
+"""RL benchmark: PPO env-steps per second end to end (collection plus updates).
+
+The ``cpu`` TFVT preset, D 512, history 10, 2 ``SubprocVecEnv`` workers; then where the time
+goes (collection: env stepping vs the policy's forward; update: PPO epochs), measured with
+SB3's own timers around the two phases.
+
+Run: ``python benchmarks/bench_rl.py`` or ``lobby-sim bench rl``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import baseline_ops_per_second  # noqa: E402
+
+GOAL = 60.0
+"""Issue #7's goal: PPO env-steps/s on 2 CPU cores."""
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--steps", type=int, default=512, help="env steps to time")
+    ap.add_argument("--envs", type=int, default=2)
+    ap.add_argument("--n-steps", type=int, default=128)
+    ap.add_argument("--feature-dim", type=int, default=512)
+    args = ap.parse_args(argv)
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from policies.finetune import make_vec
+    from policies.offline import build_model
+    from policies.rl import TFVTActorCriticPolicy
+
+    base = baseline_ops_per_second()
+    tmp = Path(tempfile.mkdtemp())
+    build_model("cpu", args.feature_dim, 10).save_checkpoint(tmp / "bc.pt")
+    vec = make_vec("a_lobby", args.envs, 0, {"sensor.feature_dim": args.feature_dim})
+    model = PPO(TFVTActorCriticPolicy, vec, n_steps=args.n_steps, batch_size=64, n_epochs=4,
+                seed=0, device="cpu", policy_kwargs={"bc_checkpoint": str(tmp / "bc.pt")})
+
+    class Phases(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.collect = self.update = 0.0
+            self._t = time.perf_counter()
+
+        def _on_rollout_start(self):
+            now = time.perf_counter()
+            self.update += now - self._t
+            self._t = now
+
+        def _on_rollout_end(self):
+            now = time.perf_counter()
+            self.collect += now - self._t
+            self._t = now
+
+        def _on_step(self):
+            return True
+
+    # Time the policy's forward alone, at the collection batch size.
+    obs = vec.reset()
+    t = time.perf_counter()
+    for _ in range(20):
+        with torch.no_grad():
+            model.policy.predict(obs)
+    forward_ms = (time.perf_counter() - t) / 20 * 1e3
+    phases = Phases()
+    t0 = time.perf_counter()
+    model.learn(args.steps, callback=phases)
+    wall = time.perf_counter() - t0
+    phases.update += time.perf_counter() - phases._t
+    vec.close()
+    rate = model.num_timesteps / wall
+    collect_steps = model.num_timesteps / args.envs
+    print(f"baseline: {base / 1e3:.0f} k small numpy ops/s (same process); torch threads "
+          f"{torch.get_num_threads()}\n")
+    print("| envs | D | history | env-steps | wall [s] | env-steps/s | goal |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"| {args.envs} | {args.feature_dim} | 10 | {model.num_timesteps} | {wall:.1f} | "
+          f"{rate:.1f} | {GOAL:.0f} |")
+    print("\nwhere the time goes:\n")
+    print("| phase | seconds | share |")
+    print("|---|---:|---:|")
+    fwd = forward_ms / 1e3 * collect_steps
+    for name, sec in (("collection: policy forward (batch of envs)", fwd),
+                      ("collection: env steps, IPC, buffer", max(phases.collect - fwd, 0.0)),
+                      ("PPO update (epochs x minibatches, forward+backward)", phases.update)):
+        print(f"| {name} | {sec:.1f} | {sec / wall:.0%} |")
+    return {"steps_per_second": rate, "wall": wall, "collect": phases.collect,
+            "update": phases.update, "forward_ms": forward_ms}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,633 @@
+"""TFVT-HRI decision model (Xue et al., ICRA 2021, §III), written in torch.
+
+Structure (paper §III-C, numbers from the public PaddlePaddle code, HRI/TFVT_HRI):
+
+* Visual token (eq. 1): ``v (D) ⊕ box embedding (50) ⊕ class embedding``, projected to ``d``.
+  The box embedding is the public code's ``get_bbox_pos_emb``: box corners relative to the image
+  centre, scaled to [-π/2, π/2], 5 points linearly spaced between x1..x2 and y1..y2, ``sin``, laid
+  out on a 5×5 meshgrid, x-grid then y-grid (2·5·5 = 50 values).
+* A learned relative frame-id embedding ``E[1..N]``. As in the public code it is added to the input
+  of *every* block (``_with_frame_emb`` in its decoder block), not only the first.
+* 6 post-LN transformer blocks (GELU FFN, LayerNorm eps 1e-6 as the public code) with a
+  frame-level block-causal mask: a token of frame t attends to every valid token of frames <= t.
+  Padding tokens are never attended to; each query always attends to itself so that no softmax row
+  is empty (no NaN for padding queries).
+* ``o`` = max-pool over the latest frame's *valid* tokens (eq. 4). When the latest frame has no
+  valid token, ``o`` is a learned vector (the public code would pool -1e10 here).
+* Heads (eq. 5-7): trigger ``W_y·o + b``; target ``W_h·o_i + b`` per latest-frame token; action
+  logits ``φ(a_k)·o`` for k = 0..K with ``φ = FFN(text ⊕ EMB(expression) ⊕ EMB(motion))``. The NULL
+  action (k = 0) gets its own learned vector so that the actor-only mode can select "do nothing".
+
+Work is not wasted (DESIGN "Model"): token slots (and whole frames) that are padding in every sample
+of the batch are dropped before the transformer (``trim=True``; the outputs are the same), the last
+block computes queries for the latest frame only (nothing else is read from it), and ``φ`` for the
+whole action table is cached between calls at inference (it does not depend on the observation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = [
+    "PRESETS",
+    "TFVT",
+    "TFVTConfig",
+    "TFVTOutput",
+    "box_sin_embedding",
+    "load_checkpoint",
+    "NEG_LOGIT",
+]
+
+#: Logit given to target slots that cannot be targets (padding). Large but finite: a sigmoid of it
+#: is exactly 0 in float32 and nothing downstream ever meets -inf or NaN.
+NEG_LOGIT = -1e4
+
+#: Bumped when the checkpoint layout changes.
+CHECKPOINT_VERSION = 1
+
+
+def _grid_size(box_emb_dim: int) -> int | None:
+    g = int(round(math.sqrt(box_emb_dim / 2)))
+    return g if g >= 2 and 2 * g * g == box_emb_dim else None
+
+
+@dataclass(frozen=True)
+class TFVTConfig:
+    """Hyper-parameters of the TFVT model.
+
+    Attributes:
+        feature_dim: D, size of the appearance vector ``v`` of a token.
+        d_model: d, width of the transformer.
+        n_heads: attention heads (``d_model`` must be divisible by it).
+        ffn_dim: hidden width of each block's feed-forward network.
+        n_blocks: transformer blocks (6 in the paper).
+        history: N, frames per observation window (latest frame is index N-1).
+        max_tokens: M, token slots per frame.
+        n_classes: token classes incl. padding (0 pad, 1 person, 2 backpack, 3 handbag,
+            4 suitcase, 5 tie, 6 cell phone).
+        box_emb_dim: size of the sinusoidal box embedding, 2·g² for a g×g grid (50 = 5×5).
+        class_emb_dim: size of the learned class embedding.
+        text_dim: size of an utterance embedding in the action table (384, all-MiniLM-L6-v2).
+        action_emb_dim: size of each of the learned expression and motion embeddings.
+        dropout: dropout probability (attention weights, residual branches, FFN hidden).
+        use_visual: include ``v`` in the token (ablation "w/o v").
+        use_position: include the box embedding (ablation "w/o Pos. Emb.").
+        use_class: include the class embedding (ablation "w/o Cls. Emb.").
+    """
+
+    feature_dim: int = 512
+    d_model: int = 512
+    n_heads: int = 8
+    ffn_dim: int = 2048
+    n_blocks: int = 6
+    history: int = 10
+    max_tokens: int = 20
+    n_classes: int = 7
+    box_emb_dim: int = 50
+    class_emb_dim: int = 16
+    text_dim: int = 384
+    action_emb_dim: int = 32
+    dropout: float = 0.0
+    use_visual: bool = True
+    use_position: bool = True
+    use_class: bool = True
+
+    def __post_init__(self) -> None:
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model {self.d_model} is not divisible by n_heads {self.n_heads}")
+        if _grid_size(self.box_emb_dim) is None:
+            raise ValueError(f"box_emb_dim must be 2*g*g for an integer grid g, got "
+                             f"{self.box_emb_dim}")
+        if not (self.use_visual or self.use_position or self.use_class):
+            raise ValueError("at least one of use_visual, use_position, use_class must be True")
+        for name in ("feature_dim", "d_model", "ffn_dim", "n_blocks", "history", "max_tokens",
+                     "n_classes", "class_emb_dim", "text_dim", "action_emb_dim"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    @property
+    def token_in_dim(self) -> int:
+        """Width of the concatenated visual token before the projection to ``d_model``."""
+        return (self.feature_dim * self.use_visual + self.box_emb_dim * self.use_position
+                + self.class_emb_dim * self.use_class)
+
+    def replace(self, **changes: Any) -> TFVTConfig:
+        """Return a copy with some fields changed (e.g. an ablation flag)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-dict form (checkpoints, manifests)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TFVTConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error (they mean a version mismatch)."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown TFVTConfig fields: {sorted(unknown)}")
+        return cls(**dict(data))
+
+    @classmethod
+    def preset(cls, name: str, **changes: Any) -> TFVTConfig:
+        """A named preset (see :data:`PRESETS`) with optional overrides."""
+        if name not in PRESETS:
+            raise KeyError(f"unknown TFVT preset {name!r}; choose from {sorted(PRESETS)}")
+        return PRESETS[name].replace(**changes)
+
+
+#: ``paper``: the paper / public code sizes. ``cpu``: the same structure (6 post-LN blocks, same
+#: token, heads, pooling), narrower, for CPU experiments; see benchmarks/bench_model.py and the
+#: report for why these widths. 32-d heads keep the attention matmuls reasonably efficient.
+PRESETS: dict[str, TFVTConfig] = {
+    "paper": TFVTConfig(d_model=512, n_heads=8, ffn_dim=2048, class_emb_dim=16,
+                        action_emb_dim=32, dropout=0.0),
+    "cpu": TFVTConfig(d_model=128, n_heads=4, ffn_dim=512, class_emb_dim=16,
+                      action_emb_dim=32, dropout=0.0),
+}
+
+
+def box_sin_embedding(boxes: Tensor, grid: int = 5) -> Tensor:
+    """Sinusoidal box embedding of the public code (``get_bbox_pos_emb``, mode ``sin``).
+
+    Args:
+        boxes: (..., 4) float, (x1, y1, x2, y2) normalised to [0, 1] (image width / height).
+        grid: g, points per axis; the output has 2·g² values.
+
+    Returns:
+        (..., 2·g²) float in [-1, 1]: the g×g x-grid (value depends on the column) flattened
+        row-major, then the g×g y-grid (value depends on the row).
+    """
+    # Public code: c' = (c - W/2) / (W/2) * π/2, i.e. (2c - 1)·π/2 for c normalised to [0, 1].
+    b = (boxes * 2.0 - 1.0) * (math.pi / 2.0)
+    t = torch.linspace(0.0, 1.0, grid, dtype=b.dtype, device=b.device)
+    x = torch.sin(b[..., 0:1] + (b[..., 2:3] - b[..., 0:1]) * t)  # (..., g)
+    y = torch.sin(b[..., 1:2] + (b[..., 3:4] - b[..., 1:2]) * t)
+    shape = x.shape[:-1] + (grid, grid)
+    xg = x.unsqueeze(-2).expand(shape)  # [i, j] = x[j]
+    yg = y.unsqueeze(-1).expand(shape)  # [i, j] = y[i]
+    return torch.cat([xg.flatten(-2), yg.flatten(-2)], dim=-1)
+
+
+class TFVTOutput(NamedTuple):
+    """Outputs of :meth:`TFVT.forward` (B = batch, M = token slots, K+1 = actions incl. NULL).
+
+    Attributes:
+        trigger_logit: (B,) logit of ŷ (initiate now).
+        target_logits: (B, M) logits of ĥ_i for the latest frame's slots; NEG_LOGIT (-1e4) on
+            padding slots.
+        action_logits: (B, K+1) logits φ(a_k)·o; index 0 is NULL.
+        pooled: (B, d) the scene vector o.
+        target_mask: (B, M) bool, valid *person* slots of the latest frame (the possible targets).
+        tokens: (B, N, M, d) per-token outputs o_i^(t) (zeros on padding), only with
+            ``return_tokens=True``; else None.
+    """
+
+    trigger_logit: Tensor
+    target_logits: Tensor
+    action_logits: Tensor
+    pooled: Tensor
+    target_mask: Tensor
+    tokens: Tensor | None = None
+
+
+class _Layout(NamedTuple):
+    """Which tokens enter the transformer and where they sit (built by :func:`_layout`).
+
+    The transformer's per-token layers (projections, FFN, LayerNorm) run on the n *active* tokens
+    stored flat, (n, d), in (sample, frame, slot) order; only attention uses a padded (B, L)
+    layout, L = the largest active count of a sample. Active tokens are the valid ones
+    (``"pack"``), every token of the kept slots and frames (``"slots"``) or all tokens
+    (``"none"``); active padding tokens are never attended to.
+
+    Attributes:
+        batch: B.
+        length: L.
+        n_query: S, the largest number of active latest-frame tokens of a sample.
+        src: (n,) flat index into B·N·M of each active token.
+        sample: (n,) its sample index.
+        frame: (n,) its frame index in [0, N).
+        slot: (n,) its slot index in [0, M).
+        valid: (n,) bool, a real token (not padding).
+        pad_pos: (n,) its position in the padded B·L attention layout.
+        key_ok: (B, L) bool, the position holds a valid token (may be attended to).
+        frame_pad: (B, L) frame index per padded position (0 where unused).
+        q_sel: (n_q,) indices (into the n active tokens) of the latest frame's tokens.
+        q_pos: (n_q,) their positions in the padded B·S query layout.
+        q_self: (B, S) each query position's own key position in [0, L) (0 where unused).
+    """
+
+    batch: int
+    length: int
+    n_query: int
+    src: Tensor
+    sample: Tensor
+    frame: Tensor
+    slot: Tensor
+    valid: Tensor
+    pad_pos: Tensor
+    key_ok: Tensor
+    frame_pad: Tensor
+    q_sel: Tensor
+    q_pos: Tensor
+    q_self: Tensor
+
+
+def _trim_mode(trim: bool | str) -> str:
+    if trim is True:
+        return "pack"
+    if trim is False:
+        return "none"
+    if trim not in ("none", "slots", "pack"):
+        raise ValueError(f"trim must be a bool or one of 'none', 'slots', 'pack', got {trim!r}")
+    return trim
+
+
+def _layout(mask: Tensor, mode: str) -> _Layout:
+    """Token layout for a (B, N, M) bool mask (see :class:`_Layout`)."""
+    bsz, n_frames, n_slots = mask.shape
+    dev = mask.device
+    if mode == "pack":
+        active = mask
+    elif mode == "slots":
+        slot_any = mask.any(dim=1).any(dim=0)  # (M,)
+        frame_any = mask.any(dim=2).any(dim=0)  # (N,)
+        frame_any[-1] = True  # the outputs are read from the latest frame: always keep it
+        active = (frame_any[:, None] & slot_any[None, :]).expand(bsz, -1, -1)
+    else:
+        active = torch.ones_like(mask)
+    if not bool(active[:, -1].any()):
+        # Nothing active in any latest frame: keep slot 0 so that no tensor below is empty.
+        active = active.clone()
+        active[:, -1, 0] = True
+    per = n_frames * n_slots
+    act = active.reshape(bsz, per)
+    src = torch.nonzero(act.reshape(-1)).flatten()
+    sample = src // per
+    rem = src % per
+    frame, slot = rem // n_slots, rem % n_slots
+    valid = mask.reshape(-1).index_select(0, src)
+    counts = act.sum(dim=1)
+    length = int(counts.max())
+    rank = (act.cumsum(dim=1) - 1).reshape(-1).index_select(0, src)
+    pad_pos = sample * length + rank
+    key_ok = torch.zeros(bsz * length, dtype=torch.bool, device=dev) \
+        .index_copy(0, pad_pos, valid).view(bsz, length)
+    frame_pad = torch.zeros(bsz * length, dtype=torch.long, device=dev) \
+        .index_copy(0, pad_pos, frame).view(bsz, length)
+    n_last = active[:, -1].sum(dim=1)
+    n_query = int(n_last.max())
+    q_sel = torch.nonzero(frame == n_frames - 1).flatten()
+    q_sample = sample.index_select(0, q_sel)
+    # Latest-frame tokens are the last n_last of each sample's active run.
+    q_rank = rank.index_select(0, q_sel) - (counts - n_last).index_select(0, q_sample)
+    q_pos = q_sample * n_query + q_rank
+    q_self = torch.zeros(bsz * n_query, dtype=torch.long, device=dev) \
+        .index_copy(0, q_pos, rank.index_select(0, q_sel)).view(bsz, n_query)
+    return _Layout(bsz, length, n_query, src, sample, frame, slot, valid, pad_pos, key_ok,
+                   frame_pad, q_sel, q_pos, q_self)
+
+
+def _attention_masks(lay: _Layout) -> tuple[Tensor, Tensor]:
+    """Attention masks in the padded layout.
+
+    Returns:
+        Additive float masks (0 = may attend, -inf = may not). ``full`` (B, 1, L, L): query i
+        may attend key j when key j is valid and its frame <= query i's frame, or when i == j
+        (no empty row, so padding queries give no NaN, not even in the backward pass).
+        ``last`` (B, 1, S, L): the latest frame's queries, which may attend every valid key (all
+        frames are <= the latest), or their own position.
+    """
+    f = lay.frame_pad
+    causal = f[:, None, :] <= f[:, :, None]  # [b, i, j]: key j's frame <= query i's frame
+    eye = torch.eye(lay.length, dtype=torch.bool, device=f.device)
+    full = (causal & lay.key_ok[:, None, :]) | eye
+    pos = torch.arange(lay.length, device=f.device)
+    last = lay.key_ok[:, None, :] | (pos[None, None, :] == lay.q_self[:, :, None])
+    # Additive float masks (0 / -inf): torch's CPU attention kernel converts a bool mask to this
+    # form on every call, so building it once per forward saves that work in all 6 blocks.
+    return _additive(full.unsqueeze(1)), _additive(last.unsqueeze(1))
+
+
+def _additive(allowed: Tensor) -> Tensor:
+    return torch.zeros(allowed.shape, dtype=torch.float32, device=allowed.device) \
+        .masked_fill_(~allowed, float("-inf"))
+
+
+class _PostLNBlock(nn.Module):
+    """Post-LN transformer block: ``x = LN(x + MHA(x)); x = LN(x + FFN(x))``, GELU FFN.
+
+    Numerically the same computation as ``nn.TransformerEncoderLayer(norm_first=False,
+    activation="gelu", batch_first=True)`` (tested), written out so that the last block can compute
+    queries for a subset of positions only.
+    """
+
+    def __init__(self, d_model: int, n_heads: int, ffn_dim: int, dropout: float, eps: float):
+        super().__init__()
+        self.n_heads = n_heads
+        self.dropout = dropout
+        self.qkv = nn.Linear(d_model, 3 * d_model)
+        self.proj = nn.Linear(d_model, d_model)
+        self.norm1 = nn.LayerNorm(d_model, eps=eps)
+        self.fc1 = nn.Linear(d_model, ffn_dim)
+        self.fc2 = nn.Linear(ffn_dim, d_model)
+        self.norm2 = nn.LayerNorm(d_model, eps=eps)
+
+    def forward(self, x: Tensor, lay: _Layout, attn_mask: Tensor, last: bool = False) -> Tensor:
+        """Apply the block to the active tokens.
+
+        Args:
+            x: (n, d) active tokens, flat (see :class:`_Layout`).
+            lay: the token layout.
+            attn_mask: (B, 1, L, L) bool (True = may attend) or float additive mask; with
+                ``last``, the (B, 1, S, L) mask of the latest frame's queries.
+            last: compute only the latest frame's tokens as queries (they still attend to every
+                key): the last block, whose other outputs nobody reads.
+
+        Returns:
+            (n, d), or (n_q, d) with ``last`` (in ``lay.q_sel`` order).
+        """
+        d = x.shape[1]
+        h = self.n_heads
+        dh = d // h
+        bsz, length = lay.batch, lay.length
+        if not last:
+            qkv = x.new_zeros(bsz * length, 3 * d).index_copy(0, lay.pad_pos, self.qkv(x))
+            q, k, v = qkv.view(bsz, length, 3, h, dh).permute(2, 0, 3, 1, 4).unbind(0)
+            xq, out_pos, n_q = x, lay.pad_pos, length
+        else:
+            xq, out_pos, n_q = x.index_select(0, lay.q_sel), lay.q_pos, lay.n_query
+            w, b = self.qkv.weight, self.qkv.bias
+            q = x.new_zeros(bsz * n_q, d).index_copy(0, out_pos, F.linear(xq, w[:d], b[:d]))
+            q = q.view(bsz, n_q, h, dh).transpose(1, 2)
+            kv = x.new_zeros(bsz * length, 2 * d).index_copy(0, lay.pad_pos,
+                                                             F.linear(x, w[d:], b[d:]))
+            k, v = kv.view(bsz, length, 2, h, dh).permute(2, 0, 3, 1, 4).unbind(0)
+        p = self.dropout if self.training else 0.0
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=p)
+        a = a.transpose(1, 2).reshape(bsz * n_q, d).index_select(0, out_pos)
+        x = self.norm1(xq + F.dropout(self.proj(a), p, self.training))
+        m = self.fc2(F.dropout(F.gelu(self.fc1(x)), p, self.training))
+        return self.norm2(x + F.dropout(m, p, self.training))
+
+
+class TFVT(nn.Module):
+    """The TFVT-HRI decision model.
+
+    Args:
+        config: model hyper-parameters.
+        text_emb: (K+1, text_dim) float utterance embeddings of the action table; row 0 (NULL) is
+            ignored (NULL has its own learned vector).
+        expression_ids: (K+1,) int64 expression id of each action, in [0, n_expressions).
+        motion_ids: (K+1,) int64 motion id of each action, in [0, n_motions).
+        n_expressions: size of the expression vocabulary.
+        n_motions: size of the motion vocabulary.
+
+    The action table is stored as buffers, so checkpoints carry it.
+    """
+
+    def __init__(self, config: TFVTConfig, text_emb: Tensor | np.ndarray,
+                 expression_ids: Tensor | np.ndarray, motion_ids: Tensor | np.ndarray,
+                 n_expressions: int, n_motions: int):
+        super().__init__()
+        text_emb = torch.as_tensor(np.asarray(text_emb) if not isinstance(text_emb, Tensor)
+                                   else text_emb, dtype=torch.float32)
+        expression_ids = torch.as_tensor(expression_ids, dtype=torch.int64)
+        motion_ids = torch.as_tensor(motion_ids, dtype=torch.int64)
+        n_act = text_emb.shape[0]
+        if text_emb.ndim != 2 or text_emb.shape[1] != config.text_dim:
+            raise ValueError(f"text_emb must be (K+1, {config.text_dim}), got "
+                             f"{tuple(text_emb.shape)}")
+        if n_act < 2:
+            raise ValueError("the action table needs NULL plus at least one action")
+        if expression_ids.shape != (n_act,) or motion_ids.shape != (n_act,):
+            raise ValueError("expression_ids and motion_ids must be (K+1,) like text_emb rows")
+        for name, ids, n in (("expression_ids", expression_ids, n_expressions),
+                             ("motion_ids", motion_ids, n_motions)):
+            if int(ids.min()) < 0 or int(ids.max()) >= n:
+                raise ValueError(f"{name} out of range [0, {n})")
+        self.config = config
+        self.n_expressions = int(n_expressions)
+        self.n_motions = int(n_motions)
+        self.register_buffer("text_emb", text_emb.clone())
+        self.register_buffer("expression_ids", expression_ids.clone())
+        self.register_buffer("motion_ids", motion_ids.clone())
+
+        c = config
+        d = c.d_model
+        self._grid = _grid_size(c.box_emb_dim)
+        self.class_emb = nn.Embedding(c.n_classes, c.class_emb_dim) if c.use_class else None
+        self.token_proj = nn.Linear(c.token_in_dim, d)
+        self.frame_emb = nn.Parameter(torch.randn(c.history, d) * 0.02)
+        self.blocks = nn.ModuleList(
+            _PostLNBlock(d, c.n_heads, c.ffn_dim, c.dropout, eps=1e-6) for _ in range(c.n_blocks))
+        # o when the latest frame holds no valid token: finite and learned.
+        self.empty_pool = nn.Parameter(torch.zeros(d))
+        self.trigger_head = nn.Linear(d, 1)
+        self.target_head = nn.Linear(d, 1)
+        # Multi-modal action encoder, eq. 2.
+        self.expression_emb = nn.Embedding(self.n_expressions, c.action_emb_dim)
+        self.motion_emb = nn.Embedding(self.n_motions, c.action_emb_dim)
+        self.action_ffn = nn.Sequential(
+            nn.Linear(c.text_dim + 2 * c.action_emb_dim, d), nn.GELU(), nn.Linear(d, d))
+        self.null_action = nn.Parameter(torch.randn(d) * 0.02)
+        self._phi_cache: tuple[tuple[int, ...], Tensor] | None = None
+
+    # ------------------------------------------------------------------ action encoder
+    @property
+    def n_actions(self) -> int:
+        """K+1, the number of actions including NULL."""
+        return int(self.text_emb.shape[0])
+
+    def _phi_params(self) -> list[Tensor]:
+        return [self.null_action, self.expression_emb.weight, self.motion_emb.weight,
+                *self.action_ffn.parameters(), self.text_emb]
+
+    def action_embeddings(self) -> Tensor:
+        """φ(a_k) for k = 0..K.
+
+        Returns:
+            (K+1, d) float; row 0 is the learned NULL vector.
+
+        When no gradient is needed the result is cached; the cache key is every input's storage
+        pointer and version counter, so optimizer steps, ``load_state_dict`` and ``.to()`` all
+        invalidate it.
+        """
+        need_grad = torch.is_grad_enabled() and any(p.requires_grad for p in self._phi_params())
+        key = tuple(v for p in self._phi_params() for v in (p.data_ptr(), p._version))
+        if not need_grad and self._phi_cache is not None and self._phi_cache[0] == key:
+            return self._phi_cache[1]
+        rows = torch.cat([self.text_emb[1:], self.expression_emb(self.expression_ids[1:]),
+                          self.motion_emb(self.motion_ids[1:])], dim=-1)
+        phi = torch.cat([self.null_action[None], self.action_ffn(rows)], dim=0)
+        if not need_grad:
+            self._phi_cache = (key, phi.detach())
+        else:
+            self._phi_cache = None
+        return phi
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, obs: Mapping[str, Tensor], *, trim: bool | str = True,
+                return_tokens: bool = False) -> TFVTOutput:
+        """Run the model on a batch of observation windows.
+
+        Args:
+            obs: dict of tensors: ``features (B, N, M, D)`` float, ``boxes (B, N, M, 4)`` float in
+                [0, 1], ``classes (B, N, M)`` int, ``mask (B, N, M)`` bool/int (1 = valid).
+                Frame N-1 is the latest. Contents of padding slots are ignored (may be anything).
+            trim: which padding tokens to leave out of the transformer; the outputs are the same
+                (up to float rounding), only the work differs. ``"slots"``: token slots (and whole
+                frames) that are padding in every sample of the batch. ``"pack"``: every padding
+                token (per sample; attention pads each sample to the batch's largest valid
+                count), never more work than ``"slots"``. ``True`` = ``"pack"``; ``False`` or
+                ``"none"``: all N·M tokens.
+            return_tokens: also return per-token outputs o_i^(t) (B, N, M, d); this makes the last
+                block compute every position, so it is slower.
+
+        Returns:
+            A :class:`TFVTOutput`.
+        """
+        c = self.config
+        mask = obs["mask"]
+        if mask.ndim != 3:
+            raise ValueError(f"mask must be (B, N, M), got {tuple(mask.shape)}")
+        bsz, n_frames, n_slots = mask.shape
+        if n_frames > c.history:
+            raise ValueError(f"observation has {n_frames} frames, model history is {c.history}")
+        dev = self.token_proj.weight.device
+        mask = (mask if mask.dtype == torch.bool else mask != 0).to(dev)
+        classes = obs["classes"].to(dev)
+        lay = _layout(mask, _trim_mode(trim))
+        valid = lay.valid.unsqueeze(-1)  # (n, 1)
+
+        def take(x: Tensor) -> Tensor:
+            """(B, N, M, ...) -> (n, ...) active tokens."""
+            x = x.to(dev)
+            return x.reshape(bsz * n_frames * n_slots, *x.shape[3:]).index_select(0, lay.src)
+
+        # Visual tokens, eq. 1. Padding inputs are zeroed (not multiplied: NaN * 0 is NaN) so that
+        # whatever a producer leaves in padded slots can never reach a valid token.
+        zero = torch.zeros((), device=dev)
+        parts = []
+        if c.use_visual:
+            parts.append(torch.where(valid, take(obs["features"]).to(torch.float32), zero))
+        if c.use_position:
+            b = torch.where(valid, take(obs["boxes"]).to(torch.float32), zero)
+            parts.append(box_sin_embedding(b, self._grid))
+        if c.use_class:
+            parts.append(self.class_emb(take(classes).long().masked_fill(~lay.valid, 0)))
+        x = self.token_proj(parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1))
+
+        # Relative frame ids: frame n of an N-frame window gets E[n + history - N] (0-based), so
+        # the latest frame always gets the last embedding, even for a shorter window.
+        fe = self.frame_emb.index_select(0, lay.frame + (c.history - n_frames))  # (n, d)
+        full_mask, last_mask = _attention_masks(lay)
+
+        n_blocks = len(self.blocks)
+        for i, block in enumerate(self.blocks):
+            last = i == n_blocks - 1 and not return_tokens
+            x = block(x + fe, lay, last_mask if last else full_mask, last=last)
+        h_last = x if not return_tokens else x.index_select(0, lay.q_sel)  # (n_q, d)
+        q_valid = lay.valid.index_select(0, lay.q_sel)  # (n_q,)
+        q_sample = lay.sample.index_select(0, lay.q_sel)
+
+        # eq. 4: max-pool over valid latest-frame tokens; a learned vector when there are none.
+        neg = torch.finfo(h_last.dtype).min
+        grid = h_last.new_full((bsz * lay.n_query, c.d_model), neg).index_copy(
+            0, lay.q_pos, h_last.masked_fill(~q_valid.unsqueeze(-1), neg))
+        pooled = grid.view(bsz, lay.n_query, c.d_model).amax(dim=1)
+        any_valid = mask[:, -1].any(dim=1, keepdim=True)
+        pooled = torch.where(any_valid, pooled, self.empty_pool.expand_as(pooled))
+
+        trigger_logit = self.trigger_head(pooled).squeeze(-1)
+        tl = self.target_head(h_last).squeeze(-1).masked_fill(~q_valid, NEG_LOGIT)
+        target_logits = tl.new_full((bsz * n_slots,), NEG_LOGIT).index_copy(
+            0, q_sample * n_slots + lay.slot.index_select(0, lay.q_sel), tl).view(bsz, n_slots)
+        action_logits = pooled @ self.action_embeddings().t()
+        target_mask = mask[:, -1] & (classes[:, -1] == 1)
+
+        tokens = None
+        if return_tokens:
+            tokens = x.new_zeros(bsz * n_frames * n_slots, c.d_model).index_copy(
+                0, lay.src, x * valid).view(bsz, n_frames, n_slots, c.d_model)
+        return TFVTOutput(trigger_logit, target_logits, action_logits, pooled, target_mask,
+                          tokens)
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_checkpoint(self, path: str | os.PathLike, extra: Mapping[str, Any] | None = None
+                        ) -> None:
+        """Write config, weights and the action table to ``path`` atomically.
+
+        Args:
+            path: destination file (``.pt``).
+            extra: optional picklable-by-torch data stored beside the model (optimizer state,
+                epoch, metrics ...); read it back with :func:`load_checkpoint`.
+        """
+        state = {
+            "format": "lobby-sim/tfvt",
+            "version": CHECKPOINT_VERSION,
+            "config": self.config.to_dict(),
+            "n_expressions": self.n_expressions,
+            "n_motions": self.n_motions,
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+            "extra": dict(extra) if extra is not None else {},
+        }
+        atomic_torch_save(state, path)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu"
+                        ) -> TFVT:
+        """Load a model written by :meth:`save_checkpoint` (in eval mode)."""
+        return load_checkpoint(path, map_location)[0]
+
+
+def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
+    """``torch.save`` to a temporary name in the same directory, then ``os.replace``."""
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    tmp = os.path.join(directory, f".{os.path.basename(path)}.tmp-{os.getpid()}")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu"
+                    ) -> tuple[TFVT, dict[str, Any]]:
+    """Load a TFVT checkpoint.
+
+    Args:
+        path: file written by :meth:`TFVT.save_checkpoint`.
+        map_location: device for the tensors.
+
+    Returns:
+        (model in eval mode, the ``extra`` dict stored with it).
+    """
+    state = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
+    if not isinstance(state, dict) or state.get("format") != "lobby-sim/tfvt":
+        raise ValueError(f"{path}: not a lobby-sim TFVT checkpoint")
+    if state.get("version", 0) > CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: checkpoint version {state['version']} is newer than this code")
+    config = TFVTConfig.from_dict(state["config"])
+    sd = state["state_dict"]
+    model = TFVT(config, sd["text_emb"], sd["expression_ids"], sd["motion_ids"],
+                 state["n_expressions"], state["n_motions"])
+    model.load_state_dict(sd)
+    model.to(map_location)
+    model.eval()
+    return model, dict(state.get("extra", {}))
