@@ -119,7 +119,8 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
         if not torch.cuda.is_available():
             raise CliError("--device cuda: no CUDA device is available here")
     if args.dagger:
-        m = dagger(args.data, args.out, args.dagger, args.scenario, epochs=args.epochs, **kwargs)
+        m = dagger(args.data, args.out, args.dagger, args.scenario, epochs=args.epochs,
+                   episodes_per_round=args.dagger_episodes, **kwargs)
     else:
         m = train_run(args.data, args.out, epochs=args.epochs, resume=args.resume, **kwargs)
     print(f"{args.out}: best epoch {m['best_epoch']}, validation trigger AP "
@@ -262,6 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
     p.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
                    help="DAgger rounds: roll out, relabel with the expert, aggregate, retrain")
+    p.add_argument("--dagger-episodes", type=int, default=10, help="learner episodes per round")
     p.add_argument("--scenario", default="a_lobby", help="scenario of the DAgger rollouts")
     p.set_defaults(func=cmd_train_bc)
 

@@ -79,7 +79,7 @@ SCALES = {
     # The demo's scale: minutes, to show the pipeline end to end (numbers are noisy).
     "tiny": Scale(train_episodes=10, test_episodes=4, epochs=3, video_epochs=2, feature_dim=128),
     # Under an hour on 2 CPU cores.
-    "small": Scale(train_episodes=80, test_episodes=30, epochs=12, video_epochs=6),
+    "small": Scale(train_episodes=80, test_episodes=30, epochs=12, video_epochs=3),
     # Closer to the paper's ~3900 positives; for a GPU machine.
     "paper": Scale(train_episodes=1200, test_episodes=200, epochs=30, video_epochs=15),
 }
@@ -119,6 +119,14 @@ def _write(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def _evaluation(run: Path, test: Path, progress: bool) -> dict[str, Any]:
+    """``evaluate_run``'s result, reused when it is newer than the run's checkpoint."""
+    saved = run / f"eval_{test.name}.json"
+    if saved.is_file() and saved.stat().st_mtime > (run / "best.pt").stat().st_mtime:
+        return json.loads(saved.read_text())
+    return evaluate_run(run, test, progress=progress)
 
 
 def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
@@ -163,7 +171,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         timings[f"train {method}"] = time.perf_counter() - t
         details[method] = {}
         for lob in LOBBIES:
-            res = evaluate_run(run, data[lob]["test"], progress=progress)
+            res = _evaluation(run, data[lob]["test"], progress)
             details[method][lob] = {k: v for k, v in res.items() if k != "_curve"}
             modes = ("trigger_only",) if method == "single-frame TFVT" else (
                 "trigger_only", "actor_only", "trigger_actor")

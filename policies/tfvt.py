@@ -14,14 +14,21 @@ Structure (paper §III-C, numbers from the public PaddlePaddle code, HRI/TFVT_HR
   is empty (no NaN for padding queries).
 * ``o`` = max-pool over the latest frame's *valid* tokens (eq. 4). When the latest frame has no
   valid token, ``o`` is a learned vector (the public code would pool -1e10 here).
-* Heads (eq. 5-7): trigger ``W_y·o + b``; target ``W_h·o_i + b`` per latest-frame token; action
-  logits ``φ(a_k)·o`` for k = 0..K with ``φ = FFN(text ⊕ EMB(expression) ⊕ EMB(motion))``. The NULL
-  action (k = 0) gets its own learned vector so that the actor-only mode can select "do nothing".
+* Heads (eq. 5-7): trigger ``W_y·o + b``; target ``W_h·o_i + b`` per latest-frame token (linear,
+  as the paper writes them; the public code uses a 256-unit ReLU MLP for both); action logits
+  ``φ(a_k)·o`` for k = 0..K with ``φ = FFN(text ⊕ EMB(expression) ⊕ EMB(motion))`` (Linear, GELU,
+  Linear). The NULL action (k = 0) gets its own learned vector so that the actor-only mode can
+  select "do nothing" (the public code keeps NULL as row 0 of its action table too).
 
-Work is not wasted (DESIGN "Model"): token slots (and whole frames) that are padding in every sample
-of the batch are dropped before the transformer (``trim=True``; the outputs are the same), the last
-block computes queries for the latest frame only (nothing else is read from it), and ``φ`` for the
-whole action table is cached between calls at inference (it does not depend on the observation).
+Work is not wasted (DESIGN "Model"), and none of this changes the outputs beyond float rounding:
+
+* Padding tokens are left out of the transformer (``trim=True`` = ``"pack"``): the per-token layers
+  run on the flat list of valid tokens only, and attention pads each sample to the batch's largest
+  valid count. ``trim="slots"`` drops only slots / frames that are padding in the whole batch;
+  ``trim=False`` runs all N·M tokens (for comparison).
+* The last block computes queries for the latest frame only (nothing else is read from it).
+* ``φ`` for the whole action table is cached between calls when no gradient is needed (it does
+  not depend on the observation).
 """
 
 from __future__ import annotations
@@ -148,9 +155,14 @@ class TFVTConfig:
         return PRESETS[name].replace(**changes)
 
 
-#: ``paper``: the paper / public code sizes. ``cpu``: the same structure (6 post-LN blocks, same
-#: token, heads, pooling), narrower, for CPU experiments; see benchmarks/bench_model.py and the
-#: report for why these widths. 32-d heads keep the attention matmuls reasonably efficient.
+#: ``paper``: the paper / public code sizes (d 512, 8 heads, FFN 2048, 6 blocks).
+#: ``cpu``: the same structure (6 post-LN blocks, 4× FFN, 32-d heads, same token, mask, pooling
+#: and heads), 4× narrower, for every CPU experiment. Chosen for learning quality first: on a
+#: synthetic proxy of the greeting task (trajectories, facing, phone and tie tokens, salutation ×
+#: category actions, K = 999) d 128 and d 96 reached a clearly lower validation loss than d 64 at
+#: equal epochs (epoch 4: 4.84 / 4.76 / 4.99, d 96 vs d 64 at epoch 14: 3.51 / 4.32), d 128 led d 96
+#: in 4 of its first 5 epochs; the widest of these that trains at roughly the goal speed (≈ 300
+#: samples/s at batch 64 on 2 cores, see benchmarks/bench_model.py) is d 128.
 PRESETS: dict[str, TFVTConfig] = {
     "paper": TFVTConfig(d_model=512, n_heads=8, ffn_dim=2048, class_emb_dim=16,
                         action_emb_dim=32, dropout=0.0),
@@ -227,6 +239,8 @@ class _Layout(NamedTuple):
         q_sel: (n_q,) indices (into the n active tokens) of the latest frame's tokens.
         q_pos: (n_q,) their positions in the padded B·S query layout.
         q_self: (B, S) each query position's own key position in [0, L) (0 where unused).
+        pad_free: unused positions of the padded B·L layout.
+        q_free: unused positions of the padded B·S query layout.
     """
 
     batch: int
@@ -243,6 +257,8 @@ class _Layout(NamedTuple):
     q_sel: Tensor
     q_pos: Tensor
     q_self: Tensor
+    pad_free: Tensor
+    q_free: Tensor
 
 
 def _trim_mode(trim: bool | str) -> str:
@@ -284,9 +300,9 @@ def _layout(mask: Tensor, mode: str) -> _Layout:
     rank = (act.cumsum(dim=1) - 1).reshape(-1).index_select(0, src)
     pad_pos = sample * length + rank
     key_ok = torch.zeros(bsz * length, dtype=torch.bool, device=dev) \
-        .index_copy(0, pad_pos, valid).view(bsz, length)
+        .index_copy_(0, pad_pos, valid).view(bsz, length)
     frame_pad = torch.zeros(bsz * length, dtype=torch.long, device=dev) \
-        .index_copy(0, pad_pos, frame).view(bsz, length)
+        .index_copy_(0, pad_pos, frame).view(bsz, length)
     n_last = active[:, -1].sum(dim=1)
     n_query = int(n_last.max())
     q_sel = torch.nonzero(frame == n_frames - 1).flatten()
@@ -295,9 +311,29 @@ def _layout(mask: Tensor, mode: str) -> _Layout:
     q_rank = rank.index_select(0, q_sel) - (counts - n_last).index_select(0, q_sample)
     q_pos = q_sample * n_query + q_rank
     q_self = torch.zeros(bsz * n_query, dtype=torch.long, device=dev) \
-        .index_copy(0, q_pos, rank.index_select(0, q_sel)).view(bsz, n_query)
+        .index_copy_(0, q_pos, rank.index_select(0, q_sel)).view(bsz, n_query)
     return _Layout(bsz, length, n_query, src, sample, frame, slot, valid, pad_pos, key_ok,
-                   frame_pad, q_sel, q_pos, q_self)
+                   frame_pad, q_sel, q_pos, q_self, _free(pad_pos, bsz * length),
+                   _free(q_pos, bsz * n_query))
+
+
+def _free(used: Tensor, n: int) -> Tensor:
+    """Indices in [0, n) that are not in ``used``."""
+    keep = torch.ones(n, dtype=torch.bool, device=used.device)
+    keep[used] = False
+    return torch.nonzero(keep).flatten()
+
+
+def _place(rows: Tensor, pos: Tensor, n: int, free: Tensor, fill: float = 0.0) -> Tensor:
+    """Put (k, C) ``rows`` at positions ``pos`` of a new (n, C) tensor; positions ``free`` = fill.
+
+    In-place writes into a fresh buffer: the out-of-place ``index_copy`` would clone the whole
+    buffer first, and only the unused rows need the fill.
+    """
+    out = rows.new_empty((n,) + rows.shape[1:])
+    if free.numel():
+        out.index_fill_(0, free, fill)
+    return out.index_copy_(0, pos, rows)
 
 
 def _attention_masks(lay: _Layout) -> tuple[Tensor, Tensor]:
@@ -364,16 +400,15 @@ class _PostLNBlock(nn.Module):
         dh = d // h
         bsz, length = lay.batch, lay.length
         if not last:
-            qkv = x.new_zeros(bsz * length, 3 * d).index_copy(0, lay.pad_pos, self.qkv(x))
+            qkv = _place(self.qkv(x), lay.pad_pos, bsz * length, lay.pad_free)
             q, k, v = qkv.view(bsz, length, 3, h, dh).permute(2, 0, 3, 1, 4).unbind(0)
             xq, out_pos, n_q = x, lay.pad_pos, length
         else:
             xq, out_pos, n_q = x.index_select(0, lay.q_sel), lay.q_pos, lay.n_query
             w, b = self.qkv.weight, self.qkv.bias
-            q = x.new_zeros(bsz * n_q, d).index_copy(0, out_pos, F.linear(xq, w[:d], b[:d]))
+            q = _place(F.linear(xq, w[:d], b[:d]), out_pos, bsz * n_q, lay.q_free)
             q = q.view(bsz, n_q, h, dh).transpose(1, 2)
-            kv = x.new_zeros(bsz * length, 2 * d).index_copy(0, lay.pad_pos,
-                                                             F.linear(x, w[d:], b[d:]))
+            kv = _place(F.linear(x, w[d:], b[d:]), lay.pad_pos, bsz * length, lay.pad_free)
             k, v = kv.view(bsz, length, 2, h, dh).permute(2, 0, 3, 1, 4).unbind(0)
         p = self.dropout if self.training else 0.0
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=p)
@@ -402,10 +437,9 @@ class TFVT(nn.Module):
                  expression_ids: Tensor | np.ndarray, motion_ids: Tensor | np.ndarray,
                  n_expressions: int, n_motions: int):
         super().__init__()
-        text_emb = torch.as_tensor(np.asarray(text_emb) if not isinstance(text_emb, Tensor)
-                                   else text_emb, dtype=torch.float32)
-        expression_ids = torch.as_tensor(expression_ids, dtype=torch.int64)
-        motion_ids = torch.as_tensor(motion_ids, dtype=torch.int64)
+        text_emb = _owned_tensor(text_emb, torch.float32)
+        expression_ids = _owned_tensor(expression_ids, torch.int64)
+        motion_ids = _owned_tensor(motion_ids, torch.int64)
         n_act = text_emb.shape[0]
         if text_emb.ndim != 2 or text_emb.shape[1] != config.text_dim:
             raise ValueError(f"text_emb must be (K+1, {config.text_dim}), got "
@@ -421,9 +455,9 @@ class TFVT(nn.Module):
         self.config = config
         self.n_expressions = int(n_expressions)
         self.n_motions = int(n_motions)
-        self.register_buffer("text_emb", text_emb.clone())
-        self.register_buffer("expression_ids", expression_ids.clone())
-        self.register_buffer("motion_ids", motion_ids.clone())
+        self.register_buffer("text_emb", text_emb)
+        self.register_buffer("expression_ids", expression_ids)
+        self.register_buffer("motion_ids", motion_ids)
 
         c = config
         d = c.d_model
@@ -545,22 +579,22 @@ class TFVT(nn.Module):
 
         # eq. 4: max-pool over valid latest-frame tokens; a learned vector when there are none.
         neg = torch.finfo(h_last.dtype).min
-        grid = h_last.new_full((bsz * lay.n_query, c.d_model), neg).index_copy(
-            0, lay.q_pos, h_last.masked_fill(~q_valid.unsqueeze(-1), neg))
+        grid = _place(h_last.masked_fill(~q_valid.unsqueeze(-1), neg), lay.q_pos,
+                      bsz * lay.n_query, lay.q_free, fill=neg)
         pooled = grid.view(bsz, lay.n_query, c.d_model).amax(dim=1)
         any_valid = mask[:, -1].any(dim=1, keepdim=True)
         pooled = torch.where(any_valid, pooled, self.empty_pool.expand_as(pooled))
 
         trigger_logit = self.trigger_head(pooled).squeeze(-1)
         tl = self.target_head(h_last).squeeze(-1).masked_fill(~q_valid, NEG_LOGIT)
-        target_logits = tl.new_full((bsz * n_slots,), NEG_LOGIT).index_copy(
+        target_logits = tl.new_full((bsz * n_slots,), NEG_LOGIT).index_copy_(
             0, q_sample * n_slots + lay.slot.index_select(0, lay.q_sel), tl).view(bsz, n_slots)
         action_logits = pooled @ self.action_embeddings().t()
         target_mask = mask[:, -1] & (classes[:, -1] == 1)
 
         tokens = None
         if return_tokens:
-            tokens = x.new_zeros(bsz * n_frames * n_slots, c.d_model).index_copy(
+            tokens = x.new_zeros(bsz * n_frames * n_slots, c.d_model).index_copy_(
                 0, lay.src, x * valid).view(bsz, n_frames, n_slots, c.d_model)
         return TFVTOutput(trigger_logit, target_logits, action_logits, pooled, target_mask,
                           tokens)
@@ -591,6 +625,17 @@ class TFVT(nn.Module):
                         ) -> TFVT:
         """Load a model written by :meth:`save_checkpoint` (in eval mode)."""
         return load_checkpoint(path, map_location)[0]
+
+
+def _owned_tensor(x: Tensor | np.ndarray, dtype: torch.dtype) -> Tensor:
+    """A tensor copy of ``x`` that the model owns.
+
+    Copying also makes read-only numpy arrays (the shipped action library is memory-mapped / not
+    writable) safe: ``torch.as_tensor`` would share their memory and warn.
+    """
+    if isinstance(x, Tensor):
+        return x.detach().to(dtype=dtype, copy=True)
+    return torch.from_numpy(np.array(x, copy=True)).to(dtype)
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:

@@ -16,7 +16,8 @@ for these synthetic images, and torchvision is not a dependency):
 * global average pool over (N, H, W) -> dropout -> Linear -> K+1 logits (index 0 = NULL).
 
 Training (:func:`train_video_baseline`) samples as TFVT's behaviour cloning does: every positive
-and as many fresh negatives per epoch on the training shards, all samples of the validation shards.
+and as many fresh negatives per epoch on the training shards; on the validation shards every
+positive and as many fixed negatives.
 The label is the expert's action id (0 = NULL for negatives); the loss is cross-entropy over K+1.
 ``best.pt`` is the epoch with the highest validation trigger AP. Outputs are written atomically,
 and epochs are seeded from ``(seed, epoch)`` as in :mod:`policies.bc`.
@@ -446,8 +447,9 @@ def train_video_baseline(train_ds: EpisodeDataset, train_shards: Sequence[int] |
 
     Each epoch draws every training positive and as many fresh negatives (seeded by ``(seed,
     epoch)``), shuffles them, and minimises cross-entropy against the expert's action id (0 = NULL
-    for negatives) with Adam. After each epoch all samples of ``val_shards`` are scored and the
-    model with the highest validation trigger AP (score ``1 - p(NULL)``) is kept as ``best.pt``.
+    for negatives) with Adam. After each epoch the balanced samples of ``val_shards`` (every
+    positive, as many fixed negatives) are scored and the model with the highest validation
+    trigger AP (score ``1 - p(NULL)``) is kept as ``best.pt``.
 
     Args:
         train_ds: the dataset (with video).
@@ -492,7 +494,9 @@ def train_video_baseline(train_ds: EpisodeDataset, train_shards: Sequence[int] |
     train_set = VideoSamples(train_ds, train_shards, cfg.history, balanced=True, seed=seed)
     if len(train_set) == 0:
         raise ValueError("no training samples in train_shards")
-    val_set = (VideoSamples(train_ds, val_shards, cfg.history, balanced=False)
+    # Validation for model selection: every positive and as many (fixed) negatives, as TFVT's
+    # BC validation; scoring all negatives every epoch cost more than the training itself.
+    val_set = (VideoSamples(train_ds, val_shards, cfg.history, balanced=True, seed=seed + 1)
                if val_shards else None)
     used = [int(i) for i in (range(len(train_ds.shards)) if train_shards is None else train_shards)]
     used += [int(i) for i in (val_shards or [])]

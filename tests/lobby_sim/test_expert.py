@@ -9,7 +9,7 @@ from lobby_sim import World, load_scenario
 from lobby_sim.actions import default_library
 from lobby_sim.expert import COOLDOWN, ScriptedExpert
 from lobby_sim.responses import RESPONSES, ResponseModel, salutation_fit
-from lobby_sim.snapshot import CLASS_PERSON, CLASS_SUITCASE
+from lobby_sim.snapshot import CLASS_SUITCASE
 from lobby_sim.tokens import VisualTokenSensor
 
 EMPTY = {"arrivals.rate_per_minute": 0.0, "arrivals.initial_parties": 0.0,

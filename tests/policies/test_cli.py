@@ -43,3 +43,15 @@ def test_generate_train_evaluate_round_trip(tmp_path, capsys):
     assert main(["evaluate", "--run", str(run), "--data", str(test)]) == 0
     out = capsys.readouterr().out
     assert "| trigger_only |" in out and "Event level" in out
+
+
+def test_dagger_round_relabels_learner_rollouts_with_the_expert(tmp_path):
+    data, run = tmp_path / "d", tmp_path / "run"
+    small = ["--set", "sensor.feature_dim=16", "--set", "episode.seconds=20"]
+    assert main(["generate", "--episodes", "2", "--out", str(data), *small]) == 0
+    assert main(["train-bc", "--data", str(data), "--out", str(run), "--epochs", "1",
+                 "--batch-size", "8", "--dagger", "1", "--dagger-episodes", "1"]) == 0
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert manifest["dagger"]["rounds"] == 1
+    rollouts = json.loads((run / "dagger_0" / "manifest.json").read_text())
+    assert rollouts["policy"] == "dagger_round_0" and rollouts["rows"]["steps"] > 0

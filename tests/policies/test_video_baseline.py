@@ -161,8 +161,9 @@ def test_training_writes_outputs_and_loss_falls(ds, run):
     for h in hist:
         assert h["train_samples"] == 2 * len(sample_index(ds, TRAIN).positives)
         assert h["train_samples_per_s"] > 0
-        assert h["val_n"] == len(sample_index(ds, VAL).positives) + len(
-            sample_index(ds, VAL).negatives)
+        # Validation: every positive and as many fixed negatives (balanced).
+        n_pos = len(sample_index(ds, VAL).positives)
+        assert h["val_n"] == min(2 * n_pos, n_pos + len(sample_index(ds, VAL).negatives))
         assert 0.0 <= h["val_trigger_ap"] <= 1.0
     # The head starts at p(NULL) = 1/2 and the rest uniform over K = 1440 actions, so the loss
     # starts near (ln 2 + ln 2K) / 2 ≈ 4.3 and falls as the expert's few actions gain mass.
