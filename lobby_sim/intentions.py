@@ -488,24 +488,6 @@ class GroupMember(Behaviour):
         """The party walks on together."""
         ped.leaving = False
 
-    def update(self, ped: Pedestrian, world: WorldView, dt: float) -> None:  # noqa: D102
-        if self.react_until >= 0 and self.react_kind == "engage" and world.time >= self.react_until:
-            self._end_reaction(ped, world)
-            return
-        if self.react_kind == "annoyed":
-            super().update(ped, world, dt)
-            return
-        self.timer += dt
-        if ped.leaving:
-            ped.goal = world.exit_point(ped)
-            return
-        if self.react_until >= 0 and world.time < self.react_until and self.react_kind == "engage":
-            self._hold_reaction(ped, world)
-            return
-        if self.react_until >= 0 and world.time >= self.react_until:
-            self._end_reaction(ped, world)
-        self.plan(ped, world, dt)
-
 
 BEHAVIOURS: dict[str, type[Behaviour]] = {
     "passing": Passing,

@@ -41,6 +41,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
 from envs.dataset import EpisodeDataset, WindowSamples
+from policies.bc import _atomic_write_text, _json_safe  # shared, not copied
 from policies.metrics import average_precision, max_f1_threshold
 from policies.tfvt import atomic_torch_save
 
@@ -406,21 +407,6 @@ def _epoch_seed(seed: int, epoch: int) -> int:
     return (int(seed) * 1_000_003 + int(epoch) * 7_919 + 12_345) % (2**63 - 1)
 
 
-def _atomic_write_text(path: str, text: str) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
-def _json_safe(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None  # JSON has no NaN / inf
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    return x
 
 
 def _selection_key(val: Mapping[str, float] | None, train_loss: float) -> tuple[float, float]:
