@@ -13,7 +13,7 @@ from typing import Protocol
 
 import numpy as np
 
-from lobby_sim.pedestrians import Pedestrian, wrap_angle
+from lobby_sim.pedestrians import Pedestrian
 
 
 class WorldView(Protocol):
@@ -497,8 +497,3 @@ BEHAVIOURS: dict[str, type[Behaviour]] = {
     "waiting": Waiting,
 }
 """Behaviour class of each single-person intention ("group" uses :class:`GroupMember`)."""
-
-
-def heading_change(prev: float | None, now: float, threshold: float = math.radians(30)) -> bool:
-    """Whether the walking direction changed by more than ``threshold`` [rad] since ``prev``."""
-    return prev is not None and abs(float(wrap_angle(now - prev))) > threshold

@@ -44,10 +44,8 @@ PED_CATEGORY = 0b10
 
 
 def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
-    """Wrap an angle to [-pi, pi) [rad]."""
-    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi if isinstance(
-        a, np.ndarray
-    ) else (a + math.pi) % (2 * math.pi) - math.pi
+    """Wrap an angle (or an array of them) to [-pi, pi) [rad]."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def turn_toward(current: float, target: float, max_step: float) -> float:
