@@ -147,6 +147,15 @@ def test_padding_contents_change_nothing(trim):
     ta = run(model, obs, trim=trim, return_tokens=True).tokens
     tb = run(model, other, trim=trim, return_tokens=True).tokens
     assert torch.equal(ta, tb)
+    # More padding slots (zeroed inputs or not) must not change anything either: padding is
+    # never attended to, whatever its hidden state.
+    extra = {k: torch.cat([v, v[:, :, :2].clone()], dim=2) for k, v in other.items()}
+    extra["mask"][:, :, M:] = 0
+    c = run(model, extra, trim=trim)
+    assert torch.allclose(c.target_logits[:, :M], a.target_logits, atol=1e-5, rtol=0)
+    assert torch.all(c.target_logits[:, M:] == NEG_LOGIT)
+    for name in ("trigger_logit", "action_logits", "pooled"):
+        assert torch.allclose(getattr(c, name), getattr(a, name), atol=1e-5, rtol=0), name
 
 
 @pytest.mark.parametrize("trim", ["none", "pack"])
