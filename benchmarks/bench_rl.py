@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     from policies.finetune import make_vec
     from policies.offline import build_model
-    from policies.rl import TFVTActorCriticPolicy
+    from policies.rl import PhaseThreads, TFVTActorCriticPolicy
 
     base = baseline_ops_per_second()
     tmp = Path(tempfile.mkdtemp())
@@ -65,7 +65,8 @@ def main(argv: list[str] | None = None) -> dict:
         def _on_step(self):
             return True
 
-    # Time the policy's forward alone, at the collection batch size.
+    # Time the policy's forward alone, at the collection batch size (1 thread, as collection).
+    torch.set_num_threads(1)
     obs = vec.reset()
     t = time.perf_counter()
     for _ in range(20):
@@ -74,14 +75,15 @@ def main(argv: list[str] | None = None) -> dict:
     forward_ms = (time.perf_counter() - t) / 20 * 1e3
     phases = Phases()
     t0 = time.perf_counter()
-    model.learn(args.steps, callback=phases)
+    # As `lobby-sim finetune`: 1 torch thread while the env workers step, all during updates.
+    model.learn(args.steps, callback=[PhaseThreads(), phases])
     wall = time.perf_counter() - t0
     phases.update += time.perf_counter() - phases._t
     vec.close()
     rate = model.num_timesteps / wall
     collect_steps = model.num_timesteps / args.envs
     print(f"baseline: {base / 1e3:.0f} k small numpy ops/s (same process); torch threads "
-          f"{torch.get_num_threads()}\n")
+          f"1 while collecting, {torch.get_num_threads()} while updating\n")
     print("| envs | D | history | env-steps | wall [s] | env-steps/s | goal |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     print(f"| {args.envs} | {args.feature_dim} | 10 | {model.num_timesteps} | {wall:.1f} | "

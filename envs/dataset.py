@@ -480,32 +480,40 @@ def split_by_seed(ds: EpisodeDataset, val_fraction: float, seed: int = 0
 class WindowSamples:
     """Samples for training or testing: N-frame windows with the expert's labels.
 
-    For training (``balanced=True``) each epoch holds every positive and as many negatives,
-    drawn afresh per epoch (call :meth:`set_epoch`); for testing all negatives are kept.
+    For training (``balanced=True``) each epoch holds every positive and
+    ``negatives_per_positive`` times as many negatives, drawn afresh per epoch (call
+    :meth:`set_epoch`); for testing all negatives are kept.
 
     Args:
         ds: the dataset.
         shards: shard indices to draw from (a split).
         history: N frames per window.
-        balanced: 1:1 positives to fresh negatives (training) or all negatives (testing).
+        balanced: positives with a fixed share of fresh negatives (training) or all negatives
+            (testing).
         seed: seed of the negative draws.
+        negatives_per_positive: negatives drawn per positive in balanced mode (1 = the paper's
+            1:1; more shows the model more of the rare hard negatives per epoch).
     """
 
     def __init__(self, ds: EpisodeDataset, shards: Sequence[int] | None, history: int,
-                 balanced: bool, seed: int = 0):
+                 balanced: bool, seed: int = 0, negatives_per_positive: float = 1.0):
+        if negatives_per_positive <= 0:
+            raise ValueError(f"negatives_per_positive must be > 0, got {negatives_per_positive}")
         self.ds = ds
         self.history = history
         self.balanced = balanced
         self.seed = seed
+        self.negatives_per_positive = negatives_per_positive
         self.index = sample_index(ds, shards)
         self.set_epoch(0)
 
     def set_epoch(self, epoch: int) -> None:
         """Draw this epoch's negatives (balanced mode); all negatives otherwise."""
         idx = self.index
-        if self.balanced and len(idx.negatives) > len(idx.positives) > 0:
+        want = int(round(self.negatives_per_positive * len(idx.positives)))
+        if self.balanced and len(idx.negatives) > want > 0:
             rng = np.random.default_rng([self.seed, epoch])
-            pick = rng.choice(len(idx.negatives), size=len(idx.positives), replace=False)
+            pick = rng.choice(len(idx.negatives), size=want, replace=False)
             negs = idx.negatives[np.sort(pick)]
         else:
             negs = idx.negatives

@@ -640,7 +640,11 @@ def _b_lobby() -> ScenarioConfig:
             false_positives_per_frame=0.4,
             box_jitter=0.06,
             class_confusion=0.08,
-            feature_noise=0.35,
+            # 1.7x the A-lobby's, on top of half the face contrast: a linear probe then reads
+            # facing at 0.79 and a raised phone at 0.76 (A: 0.89 / 0.94). At 0.35 facing fell
+            # to 0.74 against a chance of 0.67, so v carried almost nothing, where the paper's
+            # B-lobby still gained from it (F1 0.551 without v, 0.667 with).
+            feature_noise=0.25,
         ),
     )
 

@@ -27,6 +27,17 @@ def _scenario_arg(p: argparse.ArgumentParser) -> None:
                    help="override a scenario field, e.g. --set sensor.feature_dim=64 (repeatable)")
 
 
+def _positive_float(text: str) -> float:
+    """Parse a number > 0 (an argparse type)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
+    return value
+
+
 def _overrides(items: Sequence[str]) -> dict[str, object]:
     import yaml
 
@@ -112,7 +123,8 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
 
     kwargs = dict(preset=args.preset, ablate=args.ablate, history=args.history,
                   batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device,
-                  command=" ".join(sys.argv))
+                  negatives_per_positive=args.negatives_per_positive, dropout=args.dropout,
+                  weight_decay=args.weight_decay, command=" ".join(sys.argv))
     if args.device == "cuda":
         import torch
 
@@ -147,7 +159,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
 
     m = finetune(args.run, args.scenario, args.steps, args.envs, args.out, seed=args.seed,
                  overrides=_overrides(args.set), bc_coef=args.bc_coef, n_steps=args.n_steps,
-                 lr=args.lr, resume=args.resume, command=" ".join(sys.argv))
+                 lr=args.lr, resume=args.resume, trigger_temperature=args.temperature,
+                 action_sampling=args.action_sampling, command=" ".join(sys.argv))
     print(f"{args.out}: {m['steps']} steps in {m['wall_seconds']:.0f} s "
           f"({m['steps_per_second']:.1f} steps/s)")
     return 0
@@ -260,6 +273,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--negatives-per-positive", type=_positive_float, default=4.0,
+                   help="fresh negatives per positive in each epoch")
+    p.add_argument("--dropout", type=float, default=None, help="default: the preset's")
+    p.add_argument("--weight-decay", type=float, default=0.0)
     p.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
     p.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
                    help="DAgger rounds: roll out, relabel with the expert, aggregate, retrain")
@@ -283,6 +300,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of a BC term that keeps the policy near the expert")
     p.add_argument("--n-steps", type=int, default=128, help="PPO rollout length per env")
     p.add_argument("--lr", type=float, default=1e-5)
+    p.add_argument("--temperature", type=_positive_float, default=0.5,
+                   help="τ of the sampled trigger σ((y - logit H) / τ); H = the run's threshold")
+    p.add_argument("--action-sampling", choices=("softmax", "greedy"), default="softmax",
+                   help="once triggered: sample the action from the action head, or take the "
+                        "greedy decoding's (PPO then learns when and whom, not how)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     p.set_defaults(func=cmd_finetune)
 

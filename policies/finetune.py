@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 
-from policies.offline import _write_json, train_run
+from policies.offline import _write_json, operating_threshold, train_run
 from policies.tfvt import TFVT
 
 
@@ -73,13 +73,19 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
              bc_coef: float = 0.0, n_steps: int = 128, batch_size: int = 64, n_epochs: int = 4,
              lr: float = 1e-5, ent_coef: float = 0.0, clip_range: float = 0.1,
              checkpoint_every: int = 2048, resume: bool = False, progress: bool = True,
-             command: str = "") -> dict[str, Any]:
-    """PPO fine-tuning from a BC run; returns the manifest (see the module docstring)."""
+             command: str = "", trigger_temperature: float = 0.5,
+             action_sampling: str = "softmax") -> dict[str, Any]:
+    """PPO fine-tuning from a BC run; returns the manifest (see the module docstring).
+
+    The policy acts at the BC run's operating point H (its max-F1 threshold on validation
+    episodes of ``scenario``) and samples its trigger at temperature ``trigger_temperature``
+    (:mod:`policies.rl`); ``action_sampling`` is the policy's (``"softmax"`` or ``"greedy"``).
+    """
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.utils import set_random_seed
 
-    from policies.rl import BCAnchor, TFVTActorCriticPolicy
+    from policies.rl import BCAnchor, PhaseThreads, TFVTActorCriticPolicy
 
     bc_run, out = Path(bc_run), Path(out)
     best = bc_run / "best.pt"
@@ -92,10 +98,11 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     if not init.is_file():
         shutil.copyfile(best, init)
     dim = TFVT.from_checkpoint(init).config.feature_dim
+    threshold = (operating_threshold(bc_run, scenario) if (bc_run / "manifest.json").is_file()
+                 else None)
+    threshold = 0.5 if threshold is None else float(threshold)
     overrides = {**(overrides or {}), "sensor.feature_dim": dim}
     set_random_seed(seed)
-    # The env workers take the other core; a second torch thread would only wait on it.
-    torch.set_num_threads(1)
     vec = make_vec(scenario, n_envs, seed, overrides)
     ckpt_dir = out / "checkpoints"
     latest = _latest_checkpoint(ckpt_dir) if resume else None
@@ -105,9 +112,12 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
         model = PPO(TFVTActorCriticPolicy, vec, n_steps=n_steps, batch_size=batch_size,
                     n_epochs=n_epochs, learning_rate=lr, ent_coef=ent_coef,
                     clip_range=clip_range, seed=seed, device="cpu", verbose=0,
-                    policy_kwargs={"bc_checkpoint": str(init)})
+                    policy_kwargs={"bc_checkpoint": str(init), "trigger_threshold": threshold,
+                                   "trigger_temperature": trigger_temperature,
+                                   "action_sampling": action_sampling})
     model.set_logger(configure(str(out), ["csv"]))
     callbacks = CallbackList([
+        PhaseThreads(),  # first: the BC term's steps at rollout end get the update's threads
         CheckpointCallback(max(checkpoint_every // n_envs, 1), str(ckpt_dir), name_prefix="ppo"),
         BCAnchor(bc_coef),
         TqdmCallback(steps, progress),
@@ -129,7 +139,9 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
         "bc_run": str(bc_run.resolve()), "scenario": scenario, "overrides": overrides,
         "steps": int(model.num_timesteps), "envs": n_envs, "seed": seed,
         "ppo": {"n_steps": n_steps, "batch_size": batch_size, "n_epochs": n_epochs, "lr": lr,
-                "ent_coef": ent_coef, "clip_range": clip_range, "bc_coef": bc_coef},
+                "ent_coef": ent_coef, "clip_range": clip_range, "bc_coef": bc_coef,
+                "trigger_temperature": trigger_temperature, "action_sampling": action_sampling},
+        "trigger_threshold": threshold,
         "wall_seconds": wall, "steps_per_second": (model.num_timesteps - done_before) / wall
         if wall > 0 else None, "lobby_sim_version": __version__,
         "torch_version": torch.__version__,
@@ -149,7 +161,7 @@ def dagger(data: list[str], out: str | os.PathLike[str], rounds: int, scenario: 
 
     import envs  # noqa: F401
     from envs.dataset import EpisodeDataset, generate
-    from policies.inference import decide
+    from policies.inference import action_groups, decide
 
     out = Path(out)
     manifest = train_run(data, out, epochs=epochs, progress=progress, command=command,
@@ -158,9 +170,13 @@ def dagger(data: list[str], out: str | os.PathLike[str], rounds: int, scenario: 
     dim = EpisodeDataset(data[0], verify=False).feature_dim
     for r in range(rounds):
         model = TFVT.from_checkpoint(out / "best.pt").eval()
+        threshold = operating_threshold(out, scenario, model)
+        threshold = 0.5 if threshold is None else float(threshold)
+        groups = action_groups(model.text_emb.shape[0])
 
-        def learner(obs, info, model=model):
-            return decide(model, obs, mode="trigger_only", threshold=0.5, greedy=True)
+        def learner(obs, info, model=model, h=threshold, groups=groups):
+            return decide(model, obs, mode="trigger_only", threshold=h, greedy=True,
+                          groups=groups)
 
         learner.name = f"dagger_round_{r}"
         env = gym.make("LobbyGreeting-v0", scenario=scenario,

@@ -9,7 +9,12 @@ Modes (the model has a NULL action at index 0):
   action is that pick.
 
 The actor's pick is top-k weighted sampling (the public code's ``_top_k_sampling``: keep the k
-most probable actions, renormalise, sample), or the argmax with ``greedy=True``. Targets (paper
+most probable actions, renormalise, sample), or the argmax with ``greedy=True``. Given the
+actions' categories, the greedy pick is by category first: the category with the most
+probability mass, then a salutation only if the model is sure of it, then the most probable
+action. Behaviour cloning spreads the mass of one situation over the ~160 fitting actions of its
+category (the expert samples among them), so the single most probable action is often from a
+category with less mass in all. Targets (paper
 §III-C): valid *person* slots of the latest frame with σ(ĥ_i) >= H_t; if none passes, the single
 most likely person slot. A trigger is suppressed when the latest frame holds no valid person (there
 is nobody to turn to). Thresholds are inclusive (``>=``), the same convention as
@@ -19,7 +24,7 @@ is nobody to turn to). Thresholds are inclusive (``>=``), the same convention as
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -27,7 +32,8 @@ from torch import Tensor
 
 from policies.tfvt import TFVT, TFVTOutput
 
-__all__ = ["MODES", "decide", "trigger_scores", "to_batch", "run_model"]
+__all__ = ["MODES", "decide", "trigger_scores", "to_batch", "run_model", "ActionGroups",
+           "action_groups", "greedy_by_category"]
 
 MODES = ("trigger_only", "actor_only", "trigger_actor")
 
@@ -123,9 +129,69 @@ def _uniforms(n: int, generator: Any, device: torch.device) -> Tensor:
     return torch.rand(n, generator=generator).to(device)
 
 
-def _pick(logits: Tensor, top_k: int, greedy: bool, u: Tensor | None) -> Tensor:
+class ActionGroups(NamedTuple):
+    """Per action (index 0 = NULL): its category and salutation, as small integer ids."""
+
+    category: Tensor  # (A,) int64; NULL has its own id, the last
+    salutation: Tensor  # (A,) int64 index into lobby_sim.actions.SALUTATIONS (0 = "none")
+
+
+SALUTATION_CONFIDENCE = 0.6
+"""Share of its category's mass a salutation needs before greedy decoding uses it."""
+
+
+def action_groups(n_actions: int) -> ActionGroups | None:
+    """The default library's action categories and salutations.
+
+    None when the model's action count differs from the default library's (a custom library).
+    """
+    from lobby_sim.actions import CATEGORIES, default_library
+
+    lib = default_library()
+    if len(lib) != n_actions:
+        return None
+    cats = [len(CATEGORIES) if i == 0 else CATEGORIES.index(a.category)
+            for i, a in enumerate(lib.actions)]
+    return ActionGroups(torch.tensor(cats, dtype=torch.long),
+                        torch.tensor(lib.salutation_ids.tolist(), dtype=torch.long))
+
+
+def greedy_by_category(logits: Tensor, groups: ActionGroups) -> Tensor:
+    """(B,) greedy action, decoded by category, then salutation, then action.
+
+    The category is the one with the most probability mass. Within it, a salutation (sir, miss,
+    ...) is used only if it holds at least :data:`SALUTATION_CONFIDENCE` of the category's mass;
+    otherwise the action is one without a salutation ("none"), when the category has any: a
+    receptionist that is unsure whether to say "sir" or "miss" says neither. -inf entries
+    (excluded actions) never win.
+
+    Args:
+        logits: (B, A) action logits.
+        groups: the actions' categories and salutations.
+    """
+    p = torch.softmax(logits, dim=-1)
+    cats = groups.category.to(logits.device).expand_as(p)
+    sals = groups.salutation.to(logits.device).expand_as(p)
+    mass = torch.zeros(p.shape[0], int(groups.category.max()) + 1, dtype=p.dtype,
+                       device=p.device).scatter_add_(1, cats, p)
+    in_cat = cats == mass.argmax(dim=1, keepdim=True)
+    p_cat = p * in_cat
+    sal_mass = torch.zeros(p.shape[0], int(groups.salutation.max()) + 1, dtype=p.dtype,
+                           device=p.device).scatter_add_(1, sals, p_cat)
+    top_share, top_sal = (sal_mass / sal_mass.sum(1, keepdim=True).clamp_min(1e-30)).max(1)
+    neutral = in_cat & (sals == 0) & torch.isfinite(logits)
+    use_neutral = (top_share < SALUTATION_CONFIDENCE) & neutral.any(1)
+    sal_pick = torch.where(use_neutral, torch.zeros_like(top_sal), top_sal)
+    keep = in_cat & (sals == sal_pick[:, None])
+    return logits.masked_fill(~keep, float("-inf")).argmax(dim=-1)
+
+
+def _pick(logits: Tensor, top_k: int, greedy: bool, u: Tensor | None,
+          groups: ActionGroups | None = None) -> Tensor:
     """Top-k weighted sampling (or argmax) per row of (B, A) logits; -inf entries never win."""
     if greedy:
+        if groups is not None:
+            return greedy_by_category(logits, groups)
         return logits.argmax(dim=-1)
     k = max(1, min(int(top_k), logits.shape[-1]))
     vals, idx = logits.topk(k, dim=-1)
@@ -141,7 +207,8 @@ def _pick(logits: Tensor, top_k: int, greedy: bool, u: Tensor | None) -> Tensor:
 def decide(model: TFVT, obs: Mapping[str, Any], mode: str = "trigger_actor",
            threshold: float = 0.5, target_threshold: float = 0.5, top_k: int = 5,
            generator: torch.Generator | np.random.Generator | int | None = None,
-           greedy: bool = False, trim: bool | str = True) -> np.ndarray:
+           greedy: bool = False, trim: bool | str = True,
+           groups: ActionGroups | None = None) -> np.ndarray:
     """Choose env actions for a batch of observations (vector envs) or one observation.
 
     Args:
@@ -155,6 +222,8 @@ def decide(model: TFVT, obs: Mapping[str, Any], mode: str = "trigger_actor",
             None (torch's global RNG). Unused with ``greedy``.
         greedy: take the most probable action instead of sampling.
         trim: passed to :meth:`TFVT.forward`.
+        groups: the actions' categories and salutations (:func:`action_groups`); with
+            ``greedy`` the pick is decoded by category first (:func:`greedy_by_category`).
 
     Returns:
         int64 array (B, 1 + M) for a batched input, (1 + M,) for a single one:
@@ -173,10 +242,10 @@ def decide(model: TFVT, obs: Mapping[str, Any], mode: str = "trigger_actor",
     if mode == "trigger_only":
         no_null = logits.clone()
         no_null[:, 0] = float("-inf")
-        action = _pick(no_null, top_k, greedy, u)
+        action = _pick(no_null, top_k, greedy, u, groups)
         fire = p_trigger >= threshold
     else:
-        action = _pick(logits, top_k, greedy, u)
+        action = _pick(logits, top_k, greedy, u, groups)
         fire = action != 0
         if mode == "trigger_actor":
             fire = fire & (p_trigger >= threshold)

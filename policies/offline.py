@@ -4,8 +4,8 @@
 trains it with :func:`policies.bc.train_bc` and leaves a run directory with ``manifest.json``
 (what made it: data, validation seeds, config, versions). ``evaluate_run`` scores a test
 dataset: precision / recall / F1 at the threshold of maximum F1 chosen on the run's validation
-data, AP and AR over thresholds, for the three inference modes; an event-level score and the
-action-category agreement with the expert.
+data of the test set's lobby, AP and AR over thresholds, for the three inference modes; an
+event-level score and the action-category agreement with the expert.
 """
 
 from __future__ import annotations
@@ -38,6 +38,9 @@ from policies.tfvt import TFVT, TFVTConfig
 ACTOR_TOP_K = 5
 """k of the actor's top-k weighted sampling (the public code's default)."""
 
+VAL_NEGATIVES_PER_POSITIVE = 8.0
+"""Negatives per positive in the validation sets (the test sets hold ~1:60)."""
+
 ABLATIONS = {"visual": "use_visual", "position": "use_position", "class": "use_class"}
 """``--ablate`` names and the TFVTConfig switch each turns off."""
 
@@ -57,10 +60,13 @@ def _write_json(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
-def build_model(preset: str, feature_dim: int, history: int, ablate: Sequence[str] = ()
-                ) -> TFVT:
-    """A fresh TFVT of ``preset`` for features of size ``feature_dim`` and N = ``history``."""
-    changes = {"feature_dim": feature_dim, "history": history}
+def build_model(preset: str, feature_dim: int, history: int, ablate: Sequence[str] = (),
+                **model_changes: Any) -> TFVT:
+    """A fresh TFVT of ``preset`` for features of size ``feature_dim`` and N = ``history``.
+
+    ``model_changes`` overrides other :class:`TFVTConfig` fields (e.g. ``dropout``).
+    """
+    changes: dict[str, Any] = {"feature_dim": feature_dim, "history": history, **model_changes}
     for name in ablate:
         if name not in ABLATIONS:
             raise ValueError(f"--ablate {name!r}: expected one of {sorted(ABLATIONS)}")
@@ -75,8 +81,17 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
               preset: str = "cpu", ablate: Sequence[str] = (), history: int = 10,
               epochs: int = 20, batch_size: int = 64, lr: float = 3e-4, seed: int = 0,
               val_fraction: float = 0.2, device: str = "cpu", resume: bool = False,
-              progress: bool = True, command: str = "") -> dict[str, Any]:
-    """Behaviour-clone TFVT on the union of ``data`` directories; return the manifest."""
+              progress: bool = True, command: str = "", negatives_per_positive: float = 4.0,
+              weight_decay: float = 0.0, dropout: float | None = None,
+              visual_dropout: float | None = None, visual_scale: float | None = None
+              ) -> dict[str, Any]:
+    """Behaviour-clone TFVT on the union of ``data`` directories; return the manifest.
+
+    ``negatives_per_positive`` sets the training epochs' negatives per positive (fresh each
+    epoch); validation always draws :data:`VAL_NEGATIVES_PER_POSITIVE`, nearer the test sets'
+    imbalance, so the kept checkpoint is the one that best ranks rare positives. ``dropout``,
+    ``visual_dropout`` and ``visual_scale`` override the preset's (None keeps it).
+    """
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
     datasets = [EpisodeDataset(d) for d in data]
@@ -88,17 +103,22 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
         tr, va = split_by_seed(ds, val_fraction, seed)
         splits[str(d)] = {"train_seeds": [ds.seeds[i] for i in tr],
                           "val_seeds": [ds.seeds[i] for i in va]}
-        train_sets.append(WindowSamples(ds, tr, history, balanced=True, seed=seed))
-        val_sets.append(WindowSamples(ds, va, history, balanced=True, seed=seed + 1))
+        train_sets.append(WindowSamples(ds, tr, history, balanced=True, seed=seed,
+                                        negatives_per_positive=negatives_per_positive))
+        val_sets.append(WindowSamples(ds, va, history, balanced=True, seed=seed + 1,
+                                      negatives_per_positive=VAL_NEGATIVES_PER_POSITIVE))
     train_ds = EpochConcat(train_sets)
     val_ds = ConcatDataset(val_sets)
     if len(train_ds) == 0:
         raise ValueError(f"--data: no expert trigger in the training episodes of {list(data)}")
-    model = build_model(preset, dims.pop(), history, ablate)
+    changes = {k: v for k, v in (("dropout", dropout), ("visual_dropout", visual_dropout),
+                                 ("visual_scale", visual_scale)) if v is not None}
+    model = build_model(preset, dims.pop(), history, ablate, **changes)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = BCConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
-                   select_by="val_trigger_ap", progress=progress, num_threads=2)
+                   weight_decay=weight_decay, select_by="val_trigger_ap", progress=progress,
+                   num_threads=2)
     t0 = time.perf_counter()
     result = train_bc(model, train_ds, val_ds if len(val_ds) else None, out, cfg, resume=resume)
     wall = time.perf_counter() - t0
@@ -111,6 +131,7 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
         "model_config": model.config.to_dict(), "bc_config": cfg.__dict__,
         "lobby_sim_version": __version__, "torch_version": torch.__version__,
         "train_samples_per_epoch": len(train_ds), "val_samples": len(val_ds),
+        "negatives_per_positive": negatives_per_positive,
         "best_epoch": result["best_epoch"], "best_val_trigger_ap": result["best_value"],
         "wall_seconds": wall,
         "samples_per_second": len(train_ds) * epochs / wall if wall > 0 and epochs else None,
@@ -225,13 +246,21 @@ def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
     return res
 
 
-def validation_threshold(model: TFVT, manifest: dict[str, Any]) -> float | None:
-    """The max-F1 trigger threshold on the run's validation episodes (None if unavailable)."""
+def validation_threshold(model: TFVT, manifest: dict[str, Any], scenario: str | None = None
+                         ) -> float | None:
+    """The max-F1 trigger threshold on the run's validation episodes (None if unavailable).
+
+    With ``scenario``, only the validation episodes of datasets of that scenario count: a robot
+    is tuned in the lobby it serves, and one threshold for a bright and a backlit lobby fits
+    neither (their score distributions differ).
+    """
     s_all, y_all = [], []
     for d, split in manifest.get("splits", {}).items():
         if not Path(d).is_dir() or not split["val_seeds"]:
             continue
         ds = EpisodeDataset(d, verify=False)
+        if scenario is not None and ds.manifest.get("scenario") != scenario:
+            continue
         shards = [ds.seeds.index(s) for s in split["val_seeds"] if s in ds.seeds]
         scores = score_steps(model, ds, shards)
         idx = sample_index(ds, shards)
@@ -239,9 +268,38 @@ def validation_threshold(model: TFVT, manifest: dict[str, Any]) -> float | None:
         s_all.append(scores["trigger"][_subset(scores, pairs)])
         y_all.append(np.r_[np.ones(len(idx.positives)), np.zeros(len(idx.negatives))])
     if not s_all:
-        return None
+        return None if scenario is None else validation_threshold(model, manifest)
     s, y = np.concatenate(s_all), np.concatenate(y_all)
     return max_f1_threshold(s, y)[0] if y.sum() else None
+
+
+def operating_threshold(run: str | os.PathLike[str], scenario: str | None = None,
+                        model: TFVT | None = None, manifest: dict[str, Any] | None = None
+                        ) -> float | None:
+    """A BC run's operating point H in ``scenario``.
+
+    That is the max-F1 threshold on the run's validation episodes of that scenario (all of them
+    when it has none, or for ``scenario=None``). It depends on the run alone, so it is computed
+    once per scenario and kept beside the checkpoint (``val_threshold.json``, recomputed when
+    ``best.pt`` changes). None when the run has no validation data.
+    """
+    run = Path(run)
+    cache = run / "val_threshold.json"
+    best_mtime = (run / "best.pt").stat().st_mtime
+    cached = json.loads(cache.read_text()) if cache.is_file() else {}
+    if cached.get("best_mtime") != best_mtime:
+        cached = {"best_mtime": best_mtime, "thresholds": {}}
+    key = scenario or "*"
+    thresholds = cached.setdefault("thresholds", {})
+    if key in thresholds:
+        return thresholds[key]
+    if model is None:
+        model = TFVT.from_checkpoint(run / "best.pt").eval()
+    if manifest is None:
+        manifest = json.loads((run / "manifest.json").read_text())
+    thresholds[key] = validation_threshold(model, manifest, scenario)
+    _write_json(cache, cached)
+    return thresholds[key]
 
 
 def evaluate_run(run: str | os.PathLike[str], data: str | os.PathLike[str],
@@ -257,15 +315,7 @@ def evaluate_run(run: str | os.PathLike[str], data: str | os.PathLike[str],
     if ds.feature_dim != model.config.feature_dim:
         raise ValueError(f"--data {data}: features are {ds.feature_dim}-d, the model expects "
                          f"{model.config.feature_dim}")
-    # The threshold depends on the run alone: computed once, kept beside the checkpoint.
-    cache = run / "val_threshold.json"
-    best_mtime = (run / "best.pt").stat().st_mtime
-    cached = json.loads(cache.read_text()) if cache.is_file() else {}
-    if cached.get("best_mtime") == best_mtime:
-        threshold = cached["threshold"]
-    else:
-        threshold = validation_threshold(model, manifest)
-        _write_json(cache, {"threshold": threshold, "best_mtime": best_mtime})
+    threshold = operating_threshold(run, ds.manifest.get("scenario"), model, manifest)
     scores = score_steps(model, ds, range(len(ds.shards)), progress=progress)
     res = offline_metrics(scores, ds, threshold)
     if write:

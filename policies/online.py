@@ -66,28 +66,40 @@ def make_policy(name: str, env, seed: int, threshold: float | None = None, devic
     import torch
 
     if threshold is None:
-        threshold = run_threshold(name)
+        threshold = run_threshold(name, env.cfg.name)
 
-    from policies.inference import decide
+    from policies.inference import action_groups, decide
 
     torch.set_num_threads(INFERENCE_THREADS)
+    groups = action_groups(len(lib))
 
     def tfvt_policy(e, info):
         obs = e._obs()
         return decide(model, obs, mode="trigger_only", threshold=threshold,
-                      target_threshold=0.5, greedy=True)
+                      target_threshold=0.5, greedy=True, groups=groups)
 
     return tfvt_policy, (lambda: None)
 
 
-def run_threshold(run: str | os.PathLike[str]) -> float:
-    """A run's own operating point, else 0.5.
+def run_threshold(run: str | os.PathLike[str], scenario: str | None = None) -> float:
+    """A run's own operating point in ``scenario``, else 0.5.
 
-    That is the max-F1 threshold on the run's validation data, which ``evaluate`` computes.
+    For a BC run, the max-F1 threshold on its validation episodes of that lobby
+    (:func:`policies.offline.operating_threshold`, cached beside the checkpoint); a fine-tuning
+    run acts at the threshold its PPO policy was trained at.
     """
-    cache = Path(run) / "val_threshold.json"
-    value = json.loads(cache.read_text()).get("threshold") if cache.is_file() else None
-    return 0.5 if value is None else float(value)
+    from policies.offline import operating_threshold
+
+    run = Path(run)
+    manifest = run / "manifest.json"
+    if manifest.is_file():
+        data = json.loads(manifest.read_text())
+        if data.get("trigger_threshold") is not None:
+            return float(data["trigger_threshold"])
+        if (run / "best.pt").is_file():
+            value = operating_threshold(run, scenario)
+            return 0.5 if value is None else float(value)
+    return 0.5
 
 
 def load_run_model(run: str | os.PathLike[str], device: str = "cpu"):

@@ -4,16 +4,23 @@ The action distribution comes from TFVT's own heads (STYLE.md §2), not from SB3
 
 * action id: p(NULL) = 1 - ŷ, p(a_k) = ŷ · softmax_k(φ(a_k)·o) for k >= 1; when the latest frame
   shows no person there is nobody to greet and p(NULL) = 1;
+* ŷ is the trigger probability at the BC run's operating point: ŷ = σ((y - logit H) / τ), with
+  y TFVT's trigger logit, H the run's threshold and τ a temperature. With H = 0.5, τ = 1 this is
+  the paper's σ(y). The BC policy acts when σ(y) >= H; a PPO policy that sampled σ(y) itself
+  would fire, 4 times a second, at every step whose score lies below H but above zero, annoy
+  everyone and learn only to stay silent. τ < 1 sharpens ŷ around H so that sampling explores
+  near the BC policy's own decisions;
 * targets: one Bernoulli per token slot from ĥ_i, only on valid person slots, and only counted
   when an action is started (a NULL step has no targets).
 
 A value head on the pooled scene vector o is the critic. A behaviour-cloning checkpoint loads
 unchanged; the deterministic action is then exactly ``decide(..., mode="trigger_only",
-threshold=0.5, target_threshold=0.5, greedy=True)`` of the BC model.
+threshold=H, target_threshold=0.5, greedy=True)`` of the BC model.
 """
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import gymnasium as gym
@@ -26,6 +33,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import Tensor, nn
 
+from policies.inference import ActionGroups, action_groups, greedy_by_category
 from policies.losses import tfvt_loss
 from policies.tfvt import TFVT, TFVTOutput
 
@@ -36,18 +44,36 @@ LOG_ZERO = -1e9
 class TFVTDistribution(Distribution):
     """The joint distribution of (action id, target bits) built from TFVT's heads."""
 
-    def __init__(self, out: TFVTOutput):
+    def __init__(self, out: TFVTOutput, threshold: float = 0.5, temperature: float = 1.0,
+                 groups: ActionGroups | None = None, greedy_action: bool = False):
         super().__init__()
+        self.groups = groups
+        self.action_logits = out.action_logits
         present = out.target_mask.any(1)
-        y = out.trigger_logit
+        y = (out.trigger_logit - _logit(threshold)) / temperature
         log_go = torch.where(present, F.logsigmoid(y), torch.full_like(y, LOG_ZERO))
         log_stay = torch.where(present, F.logsigmoid(-y), torch.zeros_like(y))
-        log_act = F.log_softmax(out.action_logits[:, 1:], dim=-1)
+        if greedy_action:
+            # Once triggered, the action is the greedy decoding's (certain): PPO learns when
+            # and whom; how stays behaviour cloning's.
+            with torch.no_grad():
+                best = self._greedy_action() - 1
+            log_act = torch.full_like(out.action_logits[:, 1:], LOG_ZERO).scatter(
+                1, best[:, None], 0.0)
+        else:
+            log_act = F.log_softmax(out.action_logits[:, 1:], dim=-1)
         self.id_logp = torch.cat([log_stay[:, None], log_go[:, None] + log_act], dim=1)
         self.target_logits = out.target_logits
         self.target_mask = out.target_mask
         self.trigger_prob = torch.sigmoid(y) * present
-        self.action_logits = out.action_logits
+
+    def _greedy_action(self) -> Tensor:
+        """(B,) the greedy decoding's action (never NULL), as ``decide(greedy=True)``."""
+        no_null = self.action_logits.clone()
+        no_null[:, 0] = -torch.inf
+        if self.groups is not None:
+            return greedy_by_category(no_null, self.groups)
+        return no_null.argmax(1)
 
     # SB3's Distribution interface -----------------------------------------------------
     def proba_distribution_net(self, *args: Any, **kwargs: Any) -> nn.Module:  # noqa: D102
@@ -84,10 +110,13 @@ class TFVTDistribution(Distribution):
         return torch.cat([a0[:, None], self._targets(bits, a0).long()], dim=1)
 
     def mode(self) -> Tensor:
-        """The hierarchical mode: trigger iff ŷ >= 0.5, then the likeliest action and targets."""
+        """The hierarchical mode: trigger iff σ(y) >= H, then the likeliest action and targets.
+
+        The action is picked by category first, as ``decide(greedy=True)`` does.
+        """
         trig = self.trigger_prob >= 0.5
-        a0 = torch.where(trig, self.action_logits[:, 1:].argmax(1) + 1, torch.zeros_like(
-            self.trigger_prob, dtype=torch.long))
+        best = self._greedy_action()
+        a0 = torch.where(trig, best, torch.zeros_like(best))
         bits = (torch.sigmoid(self.target_logits) >= 0.5) & self.target_mask
         none = ~bits.any(1)
         best = self.target_logits.masked_fill(~self.target_mask, -torch.inf).argmax(1)
@@ -101,6 +130,12 @@ class TFVTDistribution(Distribution):
     def log_prob_from_params(self, *args: Any, **kwargs: Any):  # noqa: D102
         actions = self.sample()
         return actions, self.log_prob(actions)
+
+
+def _logit(p: float) -> float:
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"trigger_threshold: expected a probability in (0, 1), got {p}")
+    return float(np.log(p) - np.log1p(-p))
 
 
 class PassThrough(BaseFeaturesExtractor):
@@ -122,21 +157,38 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
         lr_schedule: SB3's learning-rate schedule.
         bc_checkpoint: path of a TFVT checkpoint (``TFVT.save_checkpoint``) to start from.
         trim: TFVT's padding trimming mode.
+        trigger_threshold: H, the BC run's operating point on σ(y) (its deterministic policy).
+        trigger_temperature: τ of ŷ = σ((y - logit H) / τ) (module docstring).
+        action_sampling: ``"softmax"`` (p(a_k) = ŷ · softmax_k, the module docstring) or
+            ``"greedy"``: once triggered, the greedy decoding's action, so that PPO fine-tunes
+            when and whom to greet and leaves how to behaviour cloning.
         **kwargs: passed to ``ActorCriticPolicy``.
     """
 
     def __init__(self, observation_space, action_space, lr_schedule, bc_checkpoint: str = "",
-                 trim: bool | str = True, **kwargs: Any):
+                 trim: bool | str = True, trigger_threshold: float = 0.5,
+                 trigger_temperature: float = 1.0, action_sampling: str = "softmax",
+                 **kwargs: Any):
         if not bc_checkpoint:
             raise ValueError("bc_checkpoint: expected the path of a TFVT checkpoint")
+        _logit(trigger_threshold)  # validates
+        if trigger_temperature <= 0:
+            raise ValueError(f"trigger_temperature: expected > 0, got {trigger_temperature}")
         self.bc_checkpoint = bc_checkpoint
         self.trim = trim
+        if action_sampling not in ("softmax", "greedy"):
+            raise ValueError(f"action_sampling: expected 'softmax' or 'greedy', got "
+                             f"{action_sampling!r}")
+        self.trigger_threshold = float(trigger_threshold)
+        self.trigger_temperature = float(trigger_temperature)
+        self.action_sampling = action_sampling
         kwargs["features_extractor_class"] = PassThrough
         kwargs["ortho_init"] = False  # keep the BC weights as they are
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
 
     def _build(self, lr_schedule) -> None:
         self.tfvt = TFVT.from_checkpoint(self.bc_checkpoint)
+        self.groups = action_groups(self.tfvt.text_emb.shape[0])
         self.value_head = nn.Linear(self.tfvt.config.d_model, 1)
         nn.init.zeros_(self.value_head.weight)
         nn.init.zeros_(self.value_head.bias)
@@ -145,7 +197,10 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(bc_checkpoint=self.bc_checkpoint, trim=self.trim)
+        data.update(bc_checkpoint=self.bc_checkpoint, trim=self.trim,
+                    trigger_threshold=self.trigger_threshold,
+                    trigger_temperature=self.trigger_temperature,
+                    action_sampling=self.action_sampling)
         return data
 
     @staticmethod
@@ -156,7 +211,9 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
 
     def _run(self, obs: dict[str, Tensor]) -> tuple[TFVTDistribution, Tensor]:
         out = self.tfvt(self._obs(obs), trim=self.trim)
-        return TFVTDistribution(out), self.value_head(out.pooled)
+        dist = TFVTDistribution(out, self.trigger_threshold, self.trigger_temperature,
+                                self.groups, greedy_action=self.action_sampling == "greedy")
+        return dist, self.value_head(out.pooled)
 
     def forward(self, obs, deterministic: bool = False):  # noqa: D102
         dist, values = self._run(obs)
@@ -177,17 +234,65 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
         return self.get_distribution(observation).get_actions(deterministic=deterministic)
 
 
+class PhaseThreads(BaseCallback):
+    """torch threads per PPO phase.
+
+    While the vector env's worker processes step, they take the other cores and the policy's
+    batched forward gets ``collect`` threads; during the update the workers wait, and the
+    forward and backward passes get ``update`` threads. (One fixed count wastes a core in one
+    phase or oversubscribes them in the other: OpenMP threads then spin-wait on a busy core.)
+    """
+
+    def __init__(self, collect: int = 1, update: int | None = None):
+        super().__init__()
+        self.collect = collect
+        self.update = update or max(1, os.cpu_count() or 1)
+
+    def _on_training_start(self) -> None:
+        torch.set_num_threads(self.collect)
+
+    def _on_rollout_start(self) -> None:
+        torch.set_num_threads(self.collect)
+
+    def _on_rollout_end(self) -> None:
+        torch.set_num_threads(self.update)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def balanced_pick(positive: np.ndarray, batch_size: int, positive_share: float,
+                  rng: np.random.Generator) -> np.ndarray:
+    """Indices of a batch holding ``positive_share`` of positives (drawn with replacement).
+
+    Args:
+        positive: (n,) bool, which samples are positives; both kinds must occur.
+        batch_size: samples in the batch.
+        positive_share: share of positives, in (0, 1).
+        rng: the draws' generator.
+    """
+    pos, neg = np.flatnonzero(positive), np.flatnonzero(~positive)
+    n_pos = min(max(1, int(round(positive_share * batch_size))), batch_size - 1)
+    return np.concatenate([rng.choice(pos, n_pos), rng.choice(neg, batch_size - n_pos)])
+
+
 class BCAnchor(BaseCallback):
     """Keeps PPO near behaviour cloning with a BC term.
 
     After each rollout, ``steps`` gradient steps of ``coef`` x the BC loss (eq. 8) on the
-    rollout's observations, labelled by the expert (``info["expert_action"]``). ``coef=0``
-    disables it.
+    rollout's observations, labelled by the expert (``info["expert_action"]``). Each batch
+    holds ``positive_share`` expert triggers, as behaviour cloning balanced its samples: the
+    rollout itself has ~1 trigger in 100 steps, and a BC term on it would teach only silence.
+    A rollout without any trigger is skipped for the same reason. ``coef=0`` disables it.
     """
 
-    def __init__(self, coef: float, steps: int = 2, batch_size: int = 64):
+    def __init__(self, coef: float, steps: int = 2, batch_size: int = 64,
+                 positive_share: float = 0.5):
         super().__init__()
+        if not 0.0 < positive_share < 1.0:
+            raise ValueError(f"positive_share: expected a share in (0, 1), got {positive_share}")
         self.coef, self.steps, self.batch_size = coef, steps, batch_size
+        self.positive_share = positive_share
         self._labels: list[np.ndarray] = []
 
     def _on_rollout_start(self) -> None:
@@ -210,10 +315,11 @@ class BCAnchor(BaseCallback):
         rng = np.random.default_rng(self.num_timesteps)
         # After an auto-reset the next stored obs is a new episode's first: not this label's.
         t_idx, e_idx = np.nonzero(buf.episode_starts[1:t_max + 1] < 0.5)
-        if t_idx.size == 0:
+        positive = labels[t_idx, e_idx, 0] > 0
+        if not positive.any() or positive.all():
             return
         for _ in range(self.steps):
-            pick = rng.integers(0, t_idx.size, self.batch_size)
+            pick = balanced_pick(positive, self.batch_size, self.positive_share, rng)
             idx, env = t_idx[pick], e_idx[pick]
             obs = {k: torch.as_tensor(v[idx + 1, env]) for k, v in buf.observations.items()}
             lab = torch.as_tensor(labels[idx, env])

@@ -79,7 +79,7 @@ SCALES = {
     # The demo's scale: minutes, to show the pipeline end to end (numbers are noisy).
     "tiny": Scale(train_episodes=10, test_episodes=4, epochs=3, video_epochs=2, feature_dim=128),
     # Under an hour on 2 CPU cores.
-    "small": Scale(train_episodes=80, test_episodes=30, epochs=12, video_epochs=3),
+    "small": Scale(train_episodes=80, test_episodes=30, epochs=14, video_epochs=3),
     # Closer to the paper's ~3900 positives; for a GPU machine.
     "paper": Scale(train_episodes=1200, test_episodes=200, epochs=30, video_epochs=15),
 }
@@ -192,7 +192,8 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         f"# Table I, simulated (scale `{scale}`)", "",
         "Trained on the A- and B-lobby training episodes together, tested on held-out seeds of "
         "each lobby; every positive and all negatives of the test episodes (as the paper's "
-        "135k-negative test set); threshold of maximum F1 chosen on validation episodes.", "",
+        "135k-negative test set); threshold of maximum F1 chosen on the validation episodes of "
+        "the same lobby (the video baseline is trained per lobby).", "",
         format_table(rows), "",
         "Data (steps / expert triggers): " + "; ".join(
             f"{lob} train {counts[lob]['train']['steps']} / {counts[lob]['train']['positives']},"

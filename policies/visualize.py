@@ -31,7 +31,7 @@ def visualize(scenario: str, policy: str, seconds: float, seed: int,
     overrides = dict(overrides or {})
     if policy not in BUILTIN:
         model = load_run_model(policy)
-        threshold = run_threshold(policy) if threshold is None else threshold
+        threshold = run_threshold(policy, scenario) if threshold is None else threshold
         overrides["sensor.feature_dim"] = model.config.feature_dim
     env = RerunRecorder(gym.make("LobbyGreeting-v0", scenario=scenario, overrides=overrides),
                         out, spawn=spawn)

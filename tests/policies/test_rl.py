@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from lobby_sim.actions import EXPRESSIONS, MOTIONS, default_library
-from policies.inference import decide
+from policies.inference import action_groups, decide
 from policies.tfvt import TFVT, TFVTConfig
 
 SMALL = {"sensor.feature_dim": 16, "episode.seconds": 10.0}
@@ -33,7 +33,8 @@ def make_env(n=2):
     return make_vec_env("envs:LobbyGreeting-v0", n_envs=n, seed=0, env_kwargs={"overrides": SMALL})
 
 
-def test_greedy_actions_equal_the_bc_model(checkpoint):
+@pytest.mark.parametrize("threshold,temperature", [(0.5, 1.0), (0.45, 0.5)])
+def test_greedy_actions_equal_the_bc_model(checkpoint, threshold, temperature):
     from stable_baselines3 import PPO
 
     from policies.rl import TFVTActorCriticPolicy
@@ -41,13 +42,14 @@ def test_greedy_actions_equal_the_bc_model(checkpoint):
     path, bc = checkpoint
     env = make_env()
     model = PPO(TFVTActorCriticPolicy, env, n_steps=16, batch_size=16, seed=0,
-                policy_kwargs={"bc_checkpoint": str(path)})
+                policy_kwargs={"bc_checkpoint": str(path), "trigger_threshold": threshold,
+                               "trigger_temperature": temperature})
     obs = env.reset()
     triggered = 0
     for _ in range(30):
         a_pol, _ = model.predict(obs, deterministic=True)
-        a_bc = decide(bc, obs, mode="trigger_only", threshold=0.5, target_threshold=0.5,
-                      greedy=True)
+        a_bc = decide(bc, obs, mode="trigger_only", threshold=threshold, target_threshold=0.5,
+                      greedy=True, groups=action_groups(len(default_library())))
         np.testing.assert_array_equal(a_pol, a_bc)
         triggered += int((a_pol[:, 0] > 0).sum())
         obs, *_ = env.step(a_pol)
@@ -86,6 +88,37 @@ def test_distribution_log_prob_and_entropy(checkpoint):
     act_pad = act.clone()
     act_pad[:, 10] = 1  # a padding slot
     torch.testing.assert_close(dist.log_prob(act)[:3], dist.log_prob(act_pad)[:3])
+    # At operating point H and temperature τ: P(act) = σ((y - logit H) / τ).
+    with torch.no_grad():
+        out = bc(obs)
+        sharp = TFVTDistribution(out, threshold=0.7, temperature=0.25)
+    go = 1.0 - sharp.id_logp.exp()[:, 0]
+    want = torch.sigmoid((out.trigger_logit - np.log(0.7 / 0.3)) / 0.25)
+    torch.testing.assert_close(go[:3], want[:3])
+    assert go[3] == pytest.approx(0.0)
+    # Greedy action sampling: once triggered, only the greedy decoding's action is possible.
+    groups = action_groups(out.action_logits.shape[1])
+    with torch.no_grad():
+        greedy = TFVTDistribution(out, groups=groups, greedy_action=True)
+    best = greedy.mode()[:, 0]
+    torch.manual_seed(0)
+    for _ in range(5):
+        a0 = greedy.sample()[:3, 0]
+        assert ((a0 == 0) | (a0 == greedy._greedy_action()[:3])).all()
+    probs = greedy.id_logp.exp()
+    torch.testing.assert_close(probs.sum(1), torch.ones(b))
+    torch.testing.assert_close(probs[:3, 0], dist.id_logp.exp()[:3, 0])  # same trigger
+    assert (best[best != 0] == greedy._greedy_action()[best != 0]).all()
+
+
+def test_bc_anchor_batches_hold_the_positive_share():
+    from policies.rl import balanced_pick
+
+    positive = np.zeros(500, bool)
+    positive[[7, 90, 300]] = True  # a rollout holds ~1 expert trigger in 100 steps
+    pick = balanced_pick(positive, 64, 0.5, np.random.default_rng(0))
+    assert len(pick) == 64 and positive[pick].sum() == 32
+    assert set(pick[positive[pick]]) <= {7, 90, 300}
 
 
 def test_ppo_learns_a_few_hundred_steps_and_reloads(checkpoint, tmp_path):

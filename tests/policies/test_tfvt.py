@@ -259,6 +259,25 @@ def test_ablation_removes_the_input(flag, key):
     assert (fa.pooled - fb.pooled).abs().max() > 1e-4  # the full model does see the input
 
 
+def test_visual_scale_is_a_reparametrisation_and_visual_dropout_only_trains():
+    obs = make_obs(3, seed=4)
+    base = make_model(TINY)
+    scaled = make_model(TINY.replace(visual_scale=0.1, visual_dropout=0.5))
+    # Same function once the projection's v-columns are scaled back up by 1 / 0.1.
+    with torch.no_grad():
+        scaled.token_proj.weight[:, :D] *= 10.0
+    assert_outputs_close(run(base, obs), run(scaled, obs), atol=1e-4)  # eval: no dropout
+    scaled.train()
+    torch.manual_seed(0)
+    with torch.no_grad():
+        noisy = scaled(obs)
+    assert (noisy.pooled - run(base, obs).pooled).abs().max() > 1e-3
+    with pytest.raises(ValueError):
+        TFVTConfig(visual_scale=0.0)
+    with pytest.raises(ValueError):
+        TFVTConfig(visual_dropout=1.0)
+
+
 # ---------------------------------------------------------------- block and checkpoints
 def test_block_equals_torch_encoder_layer_with_float_mask():
     torch.manual_seed(0)
@@ -453,6 +472,35 @@ def test_trigger_scores():
     assert s["argmax_action"].dtype == np.int64 and s["argmax_action"].shape == (5,)
     batch, batched = to_batch({k: v[0].numpy() for k, v in obs.items()})
     assert not batched and batch["features"].shape == (1, N, M, D)
+
+
+def test_greedy_by_category_takes_the_category_with_most_mass():
+    from policies.inference import ActionGroups, greedy_by_category
+
+    # Actions 1-2 category 0, 3-5 category 1, 6 category 2; NULL its own (3).
+    cats = torch.tensor([3, 0, 0, 1, 1, 1, 2])
+    sure = ActionGroups(cats, torch.zeros(7, dtype=torch.long))  # no salutations at all
+    p = torch.tensor([[0.05, 0.30, 0.05, 0.175, 0.175, 0.25, 0.0],  # best single: cat 0
+                      [0.05, 0.50, 0.05, 0.1, 0.1, 0.2, 0.0]])  # cat 0 has most mass too
+    logits = p.clamp_min(1e-9).log()
+    assert greedy_by_category(logits, sure).tolist() == [5, 1]
+    logits[0, 5] = float("-inf")  # an excluded action never wins, even in the best category
+    assert greedy_by_category(logits, sure)[0].item() in (3, 4)
+    # Salutations in category 1: action 3 "none", 4 "sir" (1), 5 "miss" (2).
+    sals = torch.tensor([0, 0, 0, 0, 1, 2, 0])
+    unsure = torch.tensor([[0.0, 0.0, 0.0, 0.1, 0.5, 0.4, 0.0]]).clamp_min(1e-9).log()
+    assert greedy_by_category(unsure, ActionGroups(cats, sals)).item() == 3  # says neither
+    certain = torch.tensor([[0.0, 0.0, 0.0, 0.05, 0.85, 0.1, 0.0]]).clamp_min(1e-9).log()
+    assert greedy_by_category(certain, ActionGroups(cats, sals)).item() == 4
+    # decide(greedy=True) uses it when given the groups.
+    model = make_model()
+    obs = make_obs(3, seed=2)
+    groups = ActionGroups(torch.arange(K + 1) % 3, torch.arange(K + 1) % 2)
+    by_cat = decide(model, obs, mode="actor_only", greedy=True, groups=groups)
+    with torch.no_grad():
+        want = greedy_by_category(model(obs).action_logits, groups).numpy()
+    fired = by_cat[:, 0] != 0
+    assert np.array_equal(by_cat[fired, 0], want[fired])
 
 
 def test_top_k_sampling_never_picks_an_excluded_action():
