@@ -195,6 +195,16 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1),
                                               **self.optimizer_kwargs)
 
+    def set_training_mode(self, mode: bool) -> None:
+        """SB3's train/eval switch; TFVT itself always runs without dropout.
+
+        PPO's ratio π_new(a|s) / π_old(a|s) must compare one function: the rollout's log-probs
+        come from eval mode, and dropout in the update would make every ratio noisy (and, with
+        attention dropout, the update twice as slow).
+        """
+        super().set_training_mode(mode)
+        self.tfvt.eval()
+
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(bc_checkpoint=self.bc_checkpoint, trim=self.trim,

@@ -132,6 +132,7 @@ def test_ppo_learns_a_few_hundred_steps_and_reloads(checkpoint, tmp_path):
                 learning_rate=1e-3, policy_kwargs={"bc_checkpoint": str(path)})
     before = [p.detach().clone() for p in model.policy.tfvt.parameters()]
     model.learn(256, callback=BCAnchor(0.5, steps=1, batch_size=16))
+    assert not model.policy.tfvt.training  # no dropout in PPO's ratios
     changed = any(not torch.equal(a, b) for a, b in zip(before, model.policy.tfvt.parameters()))
     assert changed and model.num_timesteps >= 256
     model.save(tmp_path / "p.zip")
