@@ -150,10 +150,9 @@ def action_groups(n_actions: int) -> ActionGroups | None:
     lib = default_library()
     if len(lib) != n_actions:
         return None
-    cats = [len(CATEGORIES) if i == 0 else CATEGORIES.index(a.category)
-            for i, a in enumerate(lib.actions)]
+    cats = np.where(lib.category_ids < 0, len(CATEGORIES), lib.category_ids)  # NULL: its own
     return ActionGroups(torch.tensor(cats, dtype=torch.long),
-                        torch.tensor(lib.salutation_ids.tolist(), dtype=torch.long))
+                        torch.tensor(lib.salutation_ids, dtype=torch.long))
 
 
 def greedy_by_category(logits: Tensor, groups: ActionGroups) -> Tensor:

@@ -53,11 +53,11 @@ class TFVTDistribution(Distribution):
         y = (out.trigger_logit - _logit(threshold)) / temperature
         log_go = torch.where(present, F.logsigmoid(y), torch.full_like(y, LOG_ZERO))
         log_stay = torch.where(present, F.logsigmoid(-y), torch.zeros_like(y))
+        self._greedy: Tensor | None = None
         if greedy_action:
             # Once triggered, the action is the greedy decoding's (certain): PPO learns when
             # and whom; how stays behaviour cloning's.
-            with torch.no_grad():
-                best = self._greedy_action() - 1
+            best = self._greedy_action() - 1
             log_act = torch.full_like(out.action_logits[:, 1:], LOG_ZERO).scatter(
                 1, best[:, None], 0.0)
         else:
@@ -68,12 +68,14 @@ class TFVTDistribution(Distribution):
         self.trigger_prob = torch.sigmoid(y) * present
 
     def _greedy_action(self) -> Tensor:
-        """(B,) the greedy decoding's action (never NULL), as ``decide(greedy=True)``."""
-        no_null = self.action_logits.clone()
-        no_null[:, 0] = -torch.inf
-        if self.groups is not None:
-            return greedy_by_category(no_null, self.groups)
-        return no_null.argmax(1)
+        """(B,) the greedy decoding's action (never NULL), as ``decide(greedy=True)``; cached."""
+        if self._greedy is None:
+            with torch.no_grad():
+                no_null = self.action_logits.clone()
+                no_null[:, 0] = -torch.inf
+                self._greedy = (greedy_by_category(no_null, self.groups)
+                                if self.groups is not None else no_null.argmax(1))
+        return self._greedy
 
     # SB3's Distribution interface -----------------------------------------------------
     def proba_distribution_net(self, *args: Any, **kwargs: Any) -> nn.Module:  # noqa: D102
