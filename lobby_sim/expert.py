@@ -53,6 +53,37 @@ MOTION_PREFERENCE = {
 """Motions an annotator picks three times as often for each category."""
 
 
+def action_preference(library: ActionLibrary) -> np.ndarray:
+    """(K+1,) the expert's sampling weight of each action within its (category, salutation)."""
+    pref = np.ones(len(library))
+    for k, a in enumerate(library.actions):
+        if a.motion in MOTION_PREFERENCE.get(a.category, ()):
+            pref[k] = 3.0
+    return pref
+
+
+def equivalent_action_distribution(library: ActionLibrary) -> np.ndarray:
+    """(K+1, K+1) float32: row a is the expert's choice distribution given that it chose a.
+
+    The expert decides a category and a salutation from what it sees, then samples the action
+    among that pair's actions by :func:`action_preference`; so an action label ``a`` says "one
+    of ``a``'s (category, salutation) actions, drawn with these weights". Row 0 (NULL) is
+    one-hot. Behaviour cloning can train on the row instead of the one label: the same
+    cross-entropy in expectation over the expert's draw, without its variance.
+    """
+    pref = action_preference(library)
+    n = len(library)
+    out = np.zeros((n, n), np.float32)
+    out[0, 0] = 1.0
+    # One key per (category, salutation) pair.
+    pair = library.category_ids * 1000 + library.salutation_ids
+    for key in np.unique(pair[1:]):
+        ids = np.flatnonzero(pair == key)
+        ids = ids[ids > 0]
+        out[np.ix_(ids, ids)] = (pref[ids] / pref[ids].sum())[None, :]
+    return out
+
+
 class ScriptedExpert:
     """Labels when, whom and how to greet.
 
@@ -68,11 +99,7 @@ class ScriptedExpert:
         self.max_tokens = max_tokens
         self.last_addressed: dict[int, float] = {}
         self._seen_greetings: dict[int, int] = {}
-        pref = np.ones(len(library))
-        for k, a in enumerate(library.actions):
-            if a.motion in MOTION_PREFERENCE.get(a.category, ()):
-                pref[k] = 3.0
-        self._weights = pref
+        self._weights = action_preference(library)
 
     def reset(self) -> None:
         """Forget everyone (a new episode)."""

@@ -35,7 +35,7 @@ from policies.losses import tfvt_loss
 from policies.metrics import average_precision
 from policies.tfvt import TFVT
 
-__all__ = ["BCConfig", "collate", "evaluate", "train_bc"]
+__all__ = ["BCConfig", "action_choices", "collate", "evaluate", "train_bc"]
 
 # dtype of each known key after collation; other keys are stacked as they come (or kept as lists).
 _DTYPES = {
@@ -69,6 +69,10 @@ class BCConfig:
         select_by: ``"val_loss"`` (lowest) or ``"val_trigger_ap"`` (highest) picks ``best.pt``.
         trim: token trimming mode passed to :meth:`TFVT.forward`.
         progress: show tqdm progress bars.
+        action_targets: ``"expert"``: the action term's target is the expert's choice
+            distribution among the labelled action's equivalents (same category and salutation,
+            :func:`lobby_sim.expert.equivalent_action_distribution`; needs the default action
+            library, else the labels are used); ``"label"``: the one-hot label, as the paper.
     """
 
     epochs: int = 20
@@ -85,6 +89,7 @@ class BCConfig:
     select_by: str = "val_loss"
     trim: bool | str = True
     progress: bool = True
+    action_targets: str = "expert"
 
     def __post_init__(self) -> None:
         if self.epochs < 0 or self.batch_size < 1 or self.lr <= 0:
@@ -92,6 +97,25 @@ class BCConfig:
         if self.select_by not in ("val_loss", "val_trigger_ap"):
             raise ValueError(f"select_by must be 'val_loss' or 'val_trigger_ap', got "
                              f"{self.select_by!r}")
+        if self.action_targets not in ("expert", "label"):
+            raise ValueError(f"action_targets must be 'expert' or 'label', got "
+                             f"{self.action_targets!r}")
+
+
+def action_choices(model: TFVT, action_targets: str) -> Tensor | None:
+    """The soft action targets of ``action_targets`` for ``model``, or None (one-hot labels).
+
+    ``"expert"`` needs the default action library (the model's K+1 must match it).
+    """
+    if action_targets != "expert":
+        return None
+    from lobby_sim.actions import default_library
+    from lobby_sim.expert import equivalent_action_distribution
+
+    lib = default_library()
+    if len(lib) != model.n_actions:
+        return None
+    return torch.from_numpy(equivalent_action_distribution(lib))
 
 
 def collate(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -304,6 +328,8 @@ def train_bc(model: TFVT, train_dataset: Dataset, val_dataset: Dataset | None,
     try:
         model.to(device)
         opt = _adam(model, cfg)
+        choices = action_choices(model, cfg.action_targets)
+        choices = None if choices is None else choices.to(device)
         history: list[dict[str, Any]] = []
         best_value: float | None = None
         best_epoch: int | None = None
@@ -342,7 +368,8 @@ def train_bc(model: TFVT, train_dataset: Dataset, val_dataset: Dataset | None,
             for batch in bar:
                 batch = _to(batch, device)
                 output = model(batch, trim=cfg.trim)
-                loss, parts = tfvt_loss(output, batch, trigger_weight=cfg.trigger_weight)
+                loss, parts = tfvt_loss(output, batch, trigger_weight=cfg.trigger_weight,
+                                        action_choices=choices)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.grad_clip is not None:

@@ -38,6 +38,17 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _probability(text: str) -> float:
+    """Parse a number in (0, 1] (an argparse type)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text}")
+    return value
+
+
 def _overrides(items: Sequence[str]) -> dict[str, object]:
     import yaml
 
@@ -124,7 +135,8 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
     kwargs = dict(preset=args.preset, ablate=args.ablate, history=args.history,
                   batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device,
                   negatives_per_positive=args.negatives_per_positive, dropout=args.dropout,
-                  weight_decay=args.weight_decay, command=" ".join(sys.argv))
+                  weight_decay=args.weight_decay, action_targets=args.action_targets,
+                  command=" ".join(sys.argv))
     if args.device == "cuda":
         import torch
 
@@ -160,7 +172,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     m = finetune(args.run, args.scenario, args.steps, args.envs, args.out, seed=args.seed,
                  overrides=_overrides(args.set), bc_coef=args.bc_coef, n_steps=args.n_steps,
                  lr=args.lr, resume=args.resume, trigger_temperature=args.temperature,
-                 action_sampling=args.action_sampling, command=" ".join(sys.argv))
+                 action_sampling=args.action_sampling, trainable=args.trainable,
+                 gamma=args.gamma, gae_lambda=args.gae_lambda, command=" ".join(sys.argv))
     print(f"{args.out}: {m['steps']} steps in {m['wall_seconds']:.0f} s "
           f"({m['steps_per_second']:.1f} steps/s)")
     return 0
@@ -277,6 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fresh negatives per positive in each epoch")
     p.add_argument("--dropout", type=float, default=None, help="default: the preset's")
     p.add_argument("--weight-decay", type=float, default=0.0)
+    p.add_argument("--action-targets", choices=("expert", "label"), default="expert",
+                   help="action loss against the expert's choice among equivalent actions "
+                        "(same category and salutation), or against the one-hot label")
     p.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
     p.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
                    help="DAgger rounds: roll out, relabel with the expert, aggregate, retrain")
@@ -296,15 +312,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--envs", type=int, default=2, help="SubprocVecEnv workers")
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--bc-coef", type=float, default=0.0,
+    p.add_argument("--bc-coef", type=float, default=0.5,
                    help="weight of a BC term that keeps the policy near the expert")
-    p.add_argument("--n-steps", type=int, default=128, help="PPO rollout length per env")
-    p.add_argument("--lr", type=float, default=1e-5)
+    p.add_argument("--n-steps", type=int, default=256, help="PPO rollout length per env")
+    p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--temperature", type=_positive_float, default=0.5,
                    help="τ of the sampled trigger σ((y - logit H) / τ); H = the run's threshold")
-    p.add_argument("--action-sampling", choices=("softmax", "greedy"), default="softmax",
-                   help="once triggered: sample the action from the action head, or take the "
-                        "greedy decoding's (PPO then learns when and whom, not how)")
+    p.add_argument("--action-sampling", choices=("softmax", "category", "greedy"),
+                   default="category",
+                   help="once triggered: sample the action from the action head, sample its "
+                        "category and take that category's greedy action, or take the greedy "
+                        "decoding's (PPO then learns when and whom, not how)")
+    p.add_argument("--trainable", choices=("all", "heads", "actions"), default="heads",
+                   help="which TFVT weights PPO updates: all; the trigger, target and action "
+                        "heads; or the target and action heads (the trigger stays BC's)")
+    p.add_argument("--gamma", type=_probability, default=0.98,
+                   help="PPO discount per 0.25 s step (0.98: ~12 s ahead)")
+    p.add_argument("--gae-lambda", type=_probability, default=0.9, help="PPO GAE λ")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     p.set_defaults(func=cmd_finetune)
 

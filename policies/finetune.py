@@ -70,22 +70,26 @@ def make_vec(scenario: str, n_envs: int, seed: int, overrides: dict[str, Any]):
 
 def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: int,
              out: str | os.PathLike[str], seed: int = 0, overrides: dict | None = None,
-             bc_coef: float = 0.0, n_steps: int = 128, batch_size: int = 64, n_epochs: int = 4,
-             lr: float = 1e-5, ent_coef: float = 0.0, clip_range: float = 0.1,
+             bc_coef: float = 0.5, n_steps: int = 256, batch_size: int = 64, n_epochs: int = 4,
+             lr: float = 1e-4, ent_coef: float = 0.0, clip_range: float = 0.1,
              checkpoint_every: int = 2048, resume: bool = False, progress: bool = True,
              command: str = "", trigger_temperature: float = 0.5,
-             action_sampling: str = "softmax") -> dict[str, Any]:
+             action_sampling: str = "category", trainable: str = "heads", gamma: float = 0.98,
+             gae_lambda: float = 0.9) -> dict[str, Any]:
     """PPO fine-tuning from a BC run; returns the manifest (see the module docstring).
 
     The policy acts at the BC run's operating point H (its max-F1 threshold on validation
     episodes of ``scenario``) and samples its trigger at temperature ``trigger_temperature``
-    (:mod:`policies.rl`); ``action_sampling`` is the policy's (``"softmax"`` or ``"greedy"``).
+    (:mod:`policies.rl`); ``action_sampling`` and ``trainable`` are the policy's
+    (:class:`policies.rl.TFVTActorCriticPolicy`); ``gamma`` and ``gae_lambda`` are PPO's
+    (at 4 decisions/s, γ = 0.98 looks ~12 s ahead: a greeting's response and a visitor's
+    leaving ungreeted both fall inside).
     """
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.utils import set_random_seed
 
-    from policies.rl import BCAnchor, PhaseThreads, TFVTActorCriticPolicy
+    from policies.rl import BCAnchor, IndexedRolloutBuffer, PhaseThreads, TFVTActorCriticPolicy
 
     bc_run, out = Path(bc_run), Path(out)
     best = bc_run / "best.pt"
@@ -107,14 +111,17 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     ckpt_dir = out / "checkpoints"
     latest = _latest_checkpoint(ckpt_dir) if resume else None
     if latest is not None:
-        model = PPO.load(latest, env=vec, device="cpu")
+        model = PPO.load(latest, env=vec, device="cpu",
+                         custom_objects={"rollout_buffer_class": IndexedRolloutBuffer})
     else:
         model = PPO(TFVTActorCriticPolicy, vec, n_steps=n_steps, batch_size=batch_size,
                     n_epochs=n_epochs, learning_rate=lr, ent_coef=ent_coef,
-                    clip_range=clip_range, seed=seed, device="cpu", verbose=0,
+                    clip_range=clip_range, gamma=gamma, gae_lambda=gae_lambda, seed=seed,
+                    device="cpu", verbose=0, rollout_buffer_class=IndexedRolloutBuffer,
                     policy_kwargs={"bc_checkpoint": str(init), "trigger_threshold": threshold,
                                    "trigger_temperature": trigger_temperature,
-                                   "action_sampling": action_sampling})
+                                   "action_sampling": action_sampling,
+                                   "trainable": trainable})
     model.set_logger(configure(str(out), ["csv"]))
     callbacks = CallbackList([
         PhaseThreads(),  # first: the BC term's steps at rollout end get the update's threads
@@ -140,7 +147,8 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
         "steps": int(model.num_timesteps), "envs": n_envs, "seed": seed,
         "ppo": {"n_steps": n_steps, "batch_size": batch_size, "n_epochs": n_epochs, "lr": lr,
                 "ent_coef": ent_coef, "clip_range": clip_range, "bc_coef": bc_coef,
-                "trigger_temperature": trigger_temperature, "action_sampling": action_sampling},
+                "trigger_temperature": trigger_temperature, "action_sampling": action_sampling,
+                "trainable": trainable, "gamma": gamma, "gae_lambda": gae_lambda},
         "trigger_threshold": threshold,
         "wall_seconds": wall, "steps_per_second": (model.num_timesteps - done_before) / wall
         if wall > 0 else None, "lobby_sim_version": __version__,

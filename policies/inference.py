@@ -155,25 +155,31 @@ def action_groups(n_actions: int) -> ActionGroups | None:
                         torch.tensor(lib.salutation_ids, dtype=torch.long))
 
 
-def greedy_by_category(logits: Tensor, groups: ActionGroups) -> Tensor:
-    """(B,) greedy action, decoded by category, then salutation, then action.
+def category_mass(logits: Tensor, groups: ActionGroups) -> Tensor:
+    """(B, C) probability mass of each category under softmax(logits); C includes NULL's id."""
+    p = torch.softmax(logits, dim=-1)
+    cats = groups.category.to(logits.device).expand_as(p)
+    return torch.zeros(p.shape[0], int(groups.category.max()) + 1, dtype=p.dtype,
+                       device=p.device).scatter_add_(1, cats, p)
 
-    The category is the one with the most probability mass. Within it, a salutation (sir, miss,
-    ...) is used only if it holds at least :data:`SALUTATION_CONFIDENCE` of the category's mass;
-    otherwise the action is one without a salutation ("none"), when the category has any: a
-    receptionist that is unsure whether to say "sir" or "miss" says neither. -inf entries
-    (excluded actions) never win.
+
+def greedy_in_category(logits: Tensor, groups: ActionGroups, category: Tensor) -> Tensor:
+    """(B,) the best action of category ``category[b]`` in each row, salutation rule applied.
+
+    Within the category a salutation (sir, miss, ...) is used only if it holds at least
+    :data:`SALUTATION_CONFIDENCE` of the category's mass; otherwise the action is one without a
+    salutation ("none"), when the category has any: a receptionist that is unsure whether to
+    say "sir" or "miss" says neither. -inf entries (excluded actions) never win.
 
     Args:
         logits: (B, A) action logits.
         groups: the actions' categories and salutations.
+        category: (B,) int64 category id per row.
     """
     p = torch.softmax(logits, dim=-1)
     cats = groups.category.to(logits.device).expand_as(p)
     sals = groups.salutation.to(logits.device).expand_as(p)
-    mass = torch.zeros(p.shape[0], int(groups.category.max()) + 1, dtype=p.dtype,
-                       device=p.device).scatter_add_(1, cats, p)
-    in_cat = cats == mass.argmax(dim=1, keepdim=True)
+    in_cat = cats == category[:, None]
     p_cat = p * in_cat
     sal_mass = torch.zeros(p.shape[0], int(groups.salutation.max()) + 1, dtype=p.dtype,
                            device=p.device).scatter_add_(1, sals, p_cat)
@@ -183,6 +189,19 @@ def greedy_by_category(logits: Tensor, groups: ActionGroups) -> Tensor:
     sal_pick = torch.where(use_neutral, torch.zeros_like(top_sal), top_sal)
     keep = in_cat & (sals == sal_pick[:, None])
     return logits.masked_fill(~keep, float("-inf")).argmax(dim=-1)
+
+
+def greedy_by_category(logits: Tensor, groups: ActionGroups) -> Tensor:
+    """(B,) greedy action, decoded by category, then salutation, then action.
+
+    The category is the one with the most probability mass; within it the action is
+    :func:`greedy_in_category`'s.
+
+    Args:
+        logits: (B, A) action logits.
+        groups: the actions' categories and salutations.
+    """
+    return greedy_in_category(logits, groups, category_mass(logits, groups).argmax(dim=1))
 
 
 def _pick(logits: Tensor, top_k: int, greedy: bool, u: Tensor | None,

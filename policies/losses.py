@@ -9,6 +9,11 @@
   is the plain NLL over every clip. We follow the code, because the Actor-Only inference mode
   (paper §IV-B, Table I) triggers exactly when the actor does not pick NULL, which only works if
   NULL was learned on negatives. ``mask_action_with_trigger=True`` gives eq. 8 literally;
+* the action labels may be replaced by the expert's soft choice among equivalent actions
+  (``action_choices``): the label says which category and salutation the expert chose, the
+  exact wording was a weighted draw among ~30-160 equivalent actions, and a one-hot target asks
+  the model to predict that draw. With a few hundred positives per run the soft targets took
+  the A-lobby test category agreement from 0.30 to 0.40 at equal epochs (docs/user_study.md);
 * the target BCE is masked by y (only positives say whom to greet) and taken over the valid
   *person* slots of the latest frame, averaged over those (sample, slot) pairs. (The public code
   averages its object loss over all tokens incl. padding and does not mask it by y; eq. 8 and the
@@ -30,7 +35,8 @@ __all__ = ["tfvt_loss"]
 
 def tfvt_loss(output: TFVTOutput, labels: Mapping[str, Tensor], trigger_weight: float = 5.0,
               action_weight: float = 1.0, target_weight: float = 1.0,
-              mask_action_with_trigger: bool = False) -> tuple[Tensor, dict[str, Tensor]]:
+              mask_action_with_trigger: bool = False, action_choices: Tensor | None = None
+              ) -> tuple[Tensor, dict[str, Tensor]]:
     """TFVT-HRI training loss.
 
     Args:
@@ -42,6 +48,9 @@ def tfvt_loss(output: TFVTOutput, labels: Mapping[str, Tensor], trigger_weight: 
         target_weight: weight of the target BCE.
         mask_action_with_trigger: mask the action CE with y as eq. 8 is written (default False:
             the public code trains NULL on negatives; see the module docstring).
+        action_choices: optional (K+1, K+1) rows of soft targets per label
+            (:func:`lobby_sim.expert.equivalent_action_distribution`): the action term is then
+            the cross-entropy against row ``a`` instead of the one-hot label ``a``.
 
     Returns:
         ``(total, parts)``: the scalar loss to minimise and a dict of detached scalars
@@ -53,7 +62,13 @@ def tfvt_loss(output: TFVTOutput, labels: Mapping[str, Tensor], trigger_weight: 
 
     trigger = F.binary_cross_entropy_with_logits(output.trigger_logit, y)
 
-    ce = F.cross_entropy(output.action_logits, action, reduction="none")  # (B,)
+    if action_choices is None:
+        ce = F.cross_entropy(output.action_logits, action, reduction="none")  # (B,)
+    else:
+        soft = action_choices.to(output.action_logits.device).index_select(0, action)
+        logp = F.log_softmax(output.action_logits, dim=-1)
+        # where, not a product: excluded actions may have logp = -inf against a soft 0.
+        ce = -torch.where(soft > 0, soft * logp, torch.zeros_like(logp)).sum(1)
     if mask_action_with_trigger:
         act = (ce * y).sum() / y.sum().clamp_min(1.0)
     else:

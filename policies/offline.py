@@ -83,14 +83,15 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
               val_fraction: float = 0.2, device: str = "cpu", resume: bool = False,
               progress: bool = True, command: str = "", negatives_per_positive: float = 4.0,
               weight_decay: float = 0.0, dropout: float | None = None,
-              visual_dropout: float | None = None, visual_scale: float | None = None
-              ) -> dict[str, Any]:
+              visual_dropout: float | None = None, visual_scale: float | None = None,
+              action_targets: str = "expert") -> dict[str, Any]:
     """Behaviour-clone TFVT on the union of ``data`` directories; return the manifest.
 
     ``negatives_per_positive`` sets the training epochs' negatives per positive (fresh each
     epoch); validation always draws :data:`VAL_NEGATIVES_PER_POSITIVE`, nearer the test sets'
     imbalance, so the kept checkpoint is the one that best ranks rare positives. ``dropout``,
-    ``visual_dropout`` and ``visual_scale`` override the preset's (None keeps it).
+    ``visual_dropout`` and ``visual_scale`` override the preset's (None keeps it);
+    ``action_targets`` is :attr:`policies.bc.BCConfig.action_targets`.
     """
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
@@ -118,7 +119,7 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
     out.mkdir(parents=True, exist_ok=True)
     cfg = BCConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                    weight_decay=weight_decay, select_by="val_trigger_ap", progress=progress,
-                   num_threads=2)
+                   num_threads=2, action_targets=action_targets)
     t0 = time.perf_counter()
     result = train_bc(model, train_ds, val_ds if len(val_ds) else None, out, cfg, resume=resume)
     wall = time.perf_counter() - t0

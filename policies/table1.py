@@ -79,7 +79,7 @@ SCALES = {
     # The demo's scale: minutes, to show the pipeline end to end (numbers are noisy).
     "tiny": Scale(train_episodes=10, test_episodes=4, epochs=3, video_epochs=2, feature_dim=128),
     # Under an hour on 2 CPU cores.
-    "small": Scale(train_episodes=80, test_episodes=30, epochs=14, video_epochs=3),
+    "small": Scale(train_episodes=80, test_episodes=30, epochs=28, video_epochs=3),
     # Closer to the paper's ~3900 positives; for a GPU machine.
     "paper": Scale(train_episodes=1200, test_episodes=200, epochs=30, video_epochs=15),
 }

@@ -47,6 +47,7 @@ from torch import Tensor, nn
 
 __all__ = [
     "PRESETS",
+    "SceneEncoding",
     "TFVT",
     "TFVTConfig",
     "TFVTOutput",
@@ -86,7 +87,11 @@ class TFVTConfig:
         class_emb_dim: size of the learned class embedding.
         text_dim: size of an utterance embedding in the action table (384, all-MiniLM-L6-v2).
         action_emb_dim: size of each of the learned expression and motion embeddings.
-        dropout: dropout probability (attention weights, residual branches, FFN hidden).
+        dropout: dropout probability of the residual branches and the FFN hidden layer.
+        attention_dropout: dropout probability of the attention weights; None = ``dropout``.
+            The presets use 0: on CPU, attention dropout makes
+            ``scaled_dot_product_attention`` leave its fused kernel, which halves training speed
+            (benchmarks/bench_model.py), and the residual and v dropouts already regularise.
         visual_dropout: dropout probability on the elements of ``v`` before the token projection
             (training only): with a few hundred positives a 512-d appearance vector lets the
             model memorise who was greeted instead of learning from pose and motion.
@@ -113,6 +118,7 @@ class TFVTConfig:
     text_dim: int = 384
     action_emb_dim: int = 32
     dropout: float = 0.0
+    attention_dropout: float | None = None
     visual_dropout: float = 0.0
     visual_scale: float = 1.0
     use_visual: bool = True
@@ -133,7 +139,9 @@ class TFVTConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.visual_scale > 0:
             raise ValueError(f"visual_scale must be > 0, got {self.visual_scale}")
-        for name in ("dropout", "visual_dropout"):
+        for name in ("dropout", "visual_dropout", "attention_dropout"):
+            if name == "attention_dropout" and self.attention_dropout is None:
+                continue
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
 
@@ -180,10 +188,14 @@ PRESETS: dict[str, TFVTConfig] = {
     # Both: v scaled to norm ~3.4 at D 512 (near the box and class embeddings') and 30%
     # dropout on it; on the Table I small data this raised the test trigger AP from 0.22 to
     # 0.46 (A) and 0.23 to 0.40 (B), where at scale 1.0 the model without v was better.
+    # Dropout 0.1 on the residual branches and the FFN, none on the attention weights (which
+    # would take SDPA off its fused kernel and halve training speed on CPU).
     "paper": TFVTConfig(d_model=512, n_heads=8, ffn_dim=2048, class_emb_dim=16,
-                        action_emb_dim=32, dropout=0.1, visual_dropout=0.3, visual_scale=0.15),
+                        action_emb_dim=32, dropout=0.1, attention_dropout=0.0,
+                        visual_dropout=0.3, visual_scale=0.15),
     "cpu": TFVTConfig(d_model=128, n_heads=4, ffn_dim=512, class_emb_dim=16,
-                      action_emb_dim=32, dropout=0.1, visual_dropout=0.3, visual_scale=0.15),
+                      action_emb_dim=32, dropout=0.1, attention_dropout=0.0,
+                      visual_dropout=0.3, visual_scale=0.15),
 }
 
 
@@ -227,6 +239,24 @@ class TFVTOutput(NamedTuple):
     target_logits: Tensor
     action_logits: Tensor
     pooled: Tensor
+    target_mask: Tensor
+    tokens: Tensor | None = None
+
+
+class SceneEncoding(NamedTuple):
+    """What the transformer computes before the heads (:meth:`TFVT.encode`).
+
+    Attributes:
+        pooled: (B, d) the scene vector o.
+        slot_outputs: (B, M, d) the latest frame's per-slot outputs (zeros where not valid).
+        slot_valid: (B, M) bool, valid latest-frame slots.
+        target_mask: (B, M) bool, valid *person* slots of the latest frame.
+        tokens: as :attr:`TFVTOutput.tokens`.
+    """
+
+    pooled: Tensor
+    slot_outputs: Tensor
+    slot_valid: Tensor
     target_mask: Tensor
     tokens: Tensor | None = None
 
@@ -352,6 +382,34 @@ def _place(rows: Tensor, pos: Tensor, n: int, free: Tensor, fill: float = 0.0) -
     return out.index_copy_(0, pos, rows)
 
 
+class _TakeRows(torch.autograd.Function):
+    """``x.index_select(0, idx)`` for indices without repeats, with a gather-free backward.
+
+    The stock backward accumulates with ``index_add_`` (a scatter-add, serial on CPU), needed
+    only when an index repeats; here every token has one position, so the gradient can be
+    written with ``index_copy_``. On the cpu preset this was ~9% of a BC training step.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, idx: Tensor) -> Tensor:  # noqa: D102
+        ctx.save_for_backward(idx)
+        ctx.rows = x.shape[0]
+        return x.index_select(0, idx)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):  # noqa: D102
+        (idx,) = ctx.saved_tensors
+        out = grad.new_zeros((ctx.rows,) + grad.shape[1:])
+        return out.index_copy_(0, idx, grad), None
+
+
+def _take_rows(x: Tensor, idx: Tensor) -> Tensor:
+    """Rows ``idx`` (distinct) of ``x``: :class:`_TakeRows` when a gradient is needed."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _TakeRows.apply(x, idx)
+    return x.index_select(0, idx)
+
+
 def _attention_masks(lay: _Layout) -> tuple[Tensor, Tensor]:
     """Attention masks in the padded layout.
 
@@ -386,10 +444,12 @@ class _PostLNBlock(nn.Module):
     queries for a subset of positions only.
     """
 
-    def __init__(self, d_model: int, n_heads: int, ffn_dim: int, dropout: float, eps: float):
+    def __init__(self, d_model: int, n_heads: int, ffn_dim: int, dropout: float, eps: float,
+                 attention_dropout: float | None = None):
         super().__init__()
         self.n_heads = n_heads
         self.dropout = dropout
+        self.attention_dropout = dropout if attention_dropout is None else attention_dropout
         self.qkv = nn.Linear(d_model, 3 * d_model)
         self.proj = nn.Linear(d_model, d_model)
         self.norm1 = nn.LayerNorm(d_model, eps=eps)
@@ -420,15 +480,16 @@ class _PostLNBlock(nn.Module):
             q, k, v = qkv.view(bsz, length, 3, h, dh).permute(2, 0, 3, 1, 4).unbind(0)
             xq, out_pos, n_q = x, lay.pad_pos, length
         else:
-            xq, out_pos, n_q = x.index_select(0, lay.q_sel), lay.q_pos, lay.n_query
+            xq, out_pos, n_q = _take_rows(x, lay.q_sel), lay.q_pos, lay.n_query
             w, b = self.qkv.weight, self.qkv.bias
             q = _place(F.linear(xq, w[:d], b[:d]), out_pos, bsz * n_q, lay.q_free)
             q = q.view(bsz, n_q, h, dh).transpose(1, 2)
             kv = _place(F.linear(x, w[d:], b[d:]), lay.pad_pos, bsz * length, lay.pad_free)
             k, v = kv.view(bsz, length, 2, h, dh).permute(2, 0, 3, 1, 4).unbind(0)
         p = self.dropout if self.training else 0.0
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=p)
-        a = a.transpose(1, 2).reshape(bsz * n_q, d).index_select(0, out_pos)
+        p_attn = self.attention_dropout if self.training else 0.0
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=p_attn)
+        a = _take_rows(a.transpose(1, 2).reshape(bsz * n_q, d), out_pos)
         x = self.norm1(xq + F.dropout(self.proj(a), p, self.training))
         m = self.fc2(F.dropout(F.gelu(self.fc1(x)), p, self.training))
         return self.norm2(x + F.dropout(m, p, self.training))
@@ -482,7 +543,8 @@ class TFVT(nn.Module):
         self.token_proj = nn.Linear(c.token_in_dim, d)
         self.frame_emb = nn.Parameter(torch.randn(c.history, d) * 0.02)
         self.blocks = nn.ModuleList(
-            _PostLNBlock(d, c.n_heads, c.ffn_dim, c.dropout, eps=1e-6) for _ in range(c.n_blocks))
+            _PostLNBlock(d, c.n_heads, c.ffn_dim, c.dropout, eps=1e-6,
+                         attention_dropout=c.attention_dropout) for _ in range(c.n_blocks))
         # o when the latest frame holds no valid token: finite and learned.
         self.empty_pool = nn.Parameter(torch.zeros(d))
         self.trigger_head = nn.Linear(d, 1)
@@ -531,7 +593,31 @@ class TFVT(nn.Module):
     # ------------------------------------------------------------------ forward
     def forward(self, obs: Mapping[str, Tensor], *, trim: bool | str = True,
                 return_tokens: bool = False) -> TFVTOutput:
-        """Run the model on a batch of observation windows.
+        """Run the model on a batch of observation windows: ``heads(encode(obs))``.
+
+        Args: as :meth:`encode`.
+
+        Returns:
+            A :class:`TFVTOutput`.
+        """
+        return self.heads(self.encode(obs, trim=trim, return_tokens=return_tokens))
+
+    def heads(self, enc: SceneEncoding) -> TFVTOutput:
+        """The trigger, target and action heads on an encoding (eqs. 5-7).
+
+        Split from :meth:`encode` so that a caller that keeps the transformer fixed (PPO on the
+        heads only, :mod:`policies.rl`) can encode a batch once and run the heads many times.
+        """
+        trigger_logit = self.trigger_head(enc.pooled).squeeze(-1)
+        target_logits = self.target_head(enc.slot_outputs).squeeze(-1).masked_fill(
+            ~enc.slot_valid, NEG_LOGIT)
+        action_logits = enc.pooled @ self.action_embeddings().t()
+        return TFVTOutput(trigger_logit, target_logits, action_logits, enc.pooled,
+                          enc.target_mask, enc.tokens)
+
+    def encode(self, obs: Mapping[str, Tensor], *, trim: bool | str = True,
+               return_tokens: bool = False) -> SceneEncoding:
+        """Run the transformer on a batch of observation windows (everything but the heads).
 
         Args:
             obs: dict of tensors: ``features (B, N, M, D)`` float, ``boxes (B, N, M, 4)`` float in
@@ -547,7 +633,7 @@ class TFVT(nn.Module):
                 block compute every position, so it is slower.
 
         Returns:
-            A :class:`TFVTOutput`.
+            A :class:`SceneEncoding`.
         """
         c = self.config
         mask = obs["mask"]
@@ -606,19 +692,19 @@ class TFVT(nn.Module):
         any_valid = mask[:, -1].any(dim=1, keepdim=True)
         pooled = torch.where(any_valid, pooled, self.empty_pool.expand_as(pooled))
 
-        trigger_logit = self.trigger_head(pooled).squeeze(-1)
-        tl = self.target_head(h_last).squeeze(-1).masked_fill(~q_valid, NEG_LOGIT)
-        target_logits = tl.new_full((bsz * n_slots,), NEG_LOGIT).index_copy_(
-            0, q_sample * n_slots + lay.slot.index_select(0, lay.q_sel), tl).view(bsz, n_slots)
-        action_logits = pooled @ self.action_embeddings().t()
+        # The latest frame's outputs by slot (B, M, d); slots that are not valid stay zero.
+        where = q_sample * n_slots + lay.slot.index_select(0, lay.q_sel)
+        slot_outputs = h_last.new_zeros(bsz * n_slots, c.d_model).index_copy_(
+            0, where, h_last * q_valid.unsqueeze(-1)).view(bsz, n_slots, c.d_model)
+        slot_valid = q_valid.new_zeros(bsz * n_slots).index_copy_(0, where, q_valid).view(
+            bsz, n_slots)
         target_mask = mask[:, -1] & (classes[:, -1] == 1)
 
         tokens = None
         if return_tokens:
             tokens = x.new_zeros(bsz * n_frames * n_slots, c.d_model).index_copy_(
                 0, lay.src, x * valid).view(bsz, n_frames, n_slots, c.d_model)
-        return TFVTOutput(trigger_logit, target_logits, action_logits, pooled, target_mask,
-                          tokens)
+        return SceneEncoding(pooled, slot_outputs, slot_valid, target_mask, tokens)
 
     # ------------------------------------------------------------------ checkpoints
     def save_checkpoint(self, path: str | os.PathLike, extra: Mapping[str, Any] | None = None

@@ -254,3 +254,27 @@ def test_expert_success_rate_200_episodes():
     success, annoyance, n = expert_success(200)
     assert 0.7 <= success < 1.0  # good, and not perfect: a learner can beat it
     assert annoyance < 0.10
+
+
+def test_equivalent_action_distribution_is_the_experts_draw():
+    from lobby_sim.expert import MOTION_PREFERENCE, equivalent_action_distribution
+
+    lib = default_library()
+    dist = equivalent_action_distribution(lib)
+    assert dist.shape == (len(lib), len(lib))
+    np.testing.assert_allclose(dist.sum(1), 1.0, rtol=1e-5)
+    assert dist[0, 0] == 1.0 and dist[0, 1:].sum() == 0
+    a = int(lib.ids_for("photo_pose", "none")[0])
+    support = np.flatnonzero(dist[a])
+    np.testing.assert_array_equal(support, lib.ids_for("photo_pose", "none"))
+    # Every action of the pair has the same row; preferred motions are drawn 3x as often.
+    for b in support:
+        np.testing.assert_array_equal(dist[b], dist[a])
+    row = dist[a, support]
+    preferred = np.array([lib.actions[k].motion in MOTION_PREFERENCE["photo_pose"]
+                          for k in support])
+    assert preferred.any() and (~preferred).any()
+    np.testing.assert_allclose(row[preferred] / row[~preferred][0], 3.0, rtol=1e-5)
+    # Another salutation of the same category is another pair.
+    other = lib.ids_for("greet", "sir")
+    assert dist[other[0], lib.ids_for("greet", "miss")].sum() == 0

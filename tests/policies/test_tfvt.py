@@ -371,6 +371,61 @@ def test_loss_matches_hand_computation():
     assert float(t3) == pytest.approx(trig + act + tgt, rel=1e-5)
 
 
+def test_soft_action_targets_are_the_expected_label_loss():
+    out = TFVTOutput(
+        trigger_logit=torch.tensor([0.5, -1.0]),
+        target_logits=torch.zeros(2, 3), pooled=torch.zeros(2, 4),
+        action_logits=torch.tensor([[0.0, 1.0, 2.0, -1.0], [1.0, 0.0, 0.0, 0.5]]),
+        target_mask=torch.ones(2, 3, dtype=torch.bool))
+    # Actions 1 and 2 are equivalent (the expert draws 1 a quarter and 2 three quarters of the
+    # time); action 3 stands alone.
+    choices = torch.tensor([[1.0, 0, 0, 0], [0, 0.25, 0.75, 0], [0, 0.25, 0.75, 0],
+                            [0, 0, 0, 1.0]])
+    labels = {"trigger": torch.tensor([1.0, 0.0]), "action": torch.tensor([1, 0]),
+              "targets": torch.zeros(2, 3)}
+    _, soft = tfvt_loss(out, labels, action_choices=choices)
+    # The expert's draw was 1 or 2: the soft loss is the label loss averaged over that draw.
+    per_label = []
+    for a, w in ((1, 0.25), (2, 0.75)):
+        _, p = tfvt_loss(out, {**labels, "action": torch.tensor([a, 0])})
+        per_label.append(w * float(p["action"]))
+    assert float(soft["action"]) == pytest.approx(sum(per_label), rel=1e-6)
+    # Identity rows are the one-hot labels.
+    _, hard = tfvt_loss(out, labels)
+    _, eye = tfvt_loss(out, labels, action_choices=torch.eye(4))
+    assert float(eye["action"]) == pytest.approx(float(hard["action"]), rel=1e-6)
+    # An excluded action (-inf logit) with soft target 0 costs nothing, not NaN.
+    out_inf = out._replace(action_logits=out.action_logits.clone().index_fill_(1,
+                                                                            torch.tensor([3]),
+                                                                            -torch.inf))
+    _, p_inf = tfvt_loss(out_inf, labels, action_choices=choices)
+    assert math.isfinite(float(p_inf["action"]))
+
+
+def test_take_rows_gradient_equals_index_select():
+    from policies.tfvt import _take_rows
+
+    x = torch.randn(7, 3, dtype=torch.float64, requires_grad=True)
+    idx = torch.tensor([5, 0, 3, 6])  # distinct, as token positions are
+    assert torch.autograd.gradcheck(lambda t: _take_rows(t, idx), (x,))
+    w = torch.randn(4, 3, dtype=torch.float64)
+    (g_take,) = torch.autograd.grad((_take_rows(x, idx) * w).sum(), x)
+    (g_stock,) = torch.autograd.grad((x.index_select(0, idx) * w).sum(), x)
+    torch.testing.assert_close(g_take, g_stock)
+
+
+def test_attention_dropout_is_separate_from_block_dropout():
+    cfg = TINY.replace(dropout=0.2)
+    assert make_model(cfg).blocks[0].attention_dropout == 0.2  # None: the block dropout
+    assert make_model(cfg.replace(attention_dropout=0.0)).blocks[0].attention_dropout == 0.0
+    assert TFVTConfig.preset("cpu").attention_dropout == 0.0
+    with pytest.raises(ValueError, match="attention_dropout"):
+        cfg.replace(attention_dropout=1.0)
+    # Old checkpoints, without the field, keep attention dropout = dropout.
+    old = {k: v for k, v in cfg.to_dict().items() if k != "attention_dropout"}
+    assert TFVTConfig.from_dict(old).attention_dropout is None
+
+
 # ---------------------------------------------------------------- inference
 class Forced(nn.Module):
     """Wraps a TFVT and overrides its trigger and/or action logits."""
