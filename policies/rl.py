@@ -215,8 +215,8 @@ SAMPLE_KEY = "_sample"
 class IndexedRolloutBuffer(DictRolloutBuffer):
     """SB3's Dict rollout buffer whose minibatches also say which rollout and row they hold.
 
-    With ``trainable="heads"`` the transformer is fixed during PPO's update, so its encoding
-    of a rollout row is the same in every epoch: :class:`TFVTActorCriticPolicy` computes it
+    With ``trainable="heads"`` or ``"actions"`` the transformer is fixed during PPO's update,
+    so its encoding of a rollout row is the same in every epoch: :class:`TFVTActorCriticPolicy` computes it
     once per row (first epoch) and reuses it (the other epochs), instead of re-running the
     transformer ``n_epochs`` times.
     """
@@ -333,7 +333,7 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
                 "classes": obs["classes"].long(), "mask": obs["mask"] > 0.5}
 
     def _encode(self, obs: dict[str, Tensor]) -> SceneEncoding:
-        """TFVT's encoding of ``obs``; reused per rollout row when only the heads learn."""
+        """TFVT's encoding of ``obs``; reused per rollout row when the transformer is frozen."""
         if TRAINABLE[self.trainable] is None:
             return self.tfvt.encode(self._obs(obs), trim=self.trim)
         if SAMPLE_KEY not in obs:
