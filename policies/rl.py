@@ -216,9 +216,9 @@ class IndexedRolloutBuffer(DictRolloutBuffer):
     """SB3's Dict rollout buffer whose minibatches also say which rollout and row they hold.
 
     With ``trainable="heads"`` or ``"actions"`` the transformer is fixed during PPO's update,
-    so its encoding of a rollout row is the same in every epoch: :class:`TFVTActorCriticPolicy` computes it
-    once per row (first epoch) and reuses it (the other epochs), instead of re-running the
-    transformer ``n_epochs`` times.
+    so its encoding of a rollout row is the same in every epoch:
+    :class:`TFVTActorCriticPolicy` computes it once per row (first epoch) and reuses it (the
+    other epochs), instead of re-running the transformer ``n_epochs`` times.
     """
 
     def reset(self) -> None:  # noqa: D102
