@@ -619,6 +619,11 @@ class EpisodeDataset:
                                    f", expected (steps, {1 + self.max_tokens}) (1 + the "
                                    "manifest's max_tokens)")
 
+    def __reduce__(self):
+        # Pickles as its path (for worker processes): the memory-mapped arrays would pickle as
+        # copies of the whole dataset. The shards were verified when this copy was opened.
+        return (type(self), (os.fspath(self.root), False))
+
     @property
     def seeds(self) -> list[int]:
         """Episode seeds, in manifest order."""

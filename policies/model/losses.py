@@ -35,8 +35,8 @@ __all__ = ["tfvt_loss"]
 
 def tfvt_loss(output: TFVTOutput, labels: Mapping[str, Tensor], trigger_weight: float = 5.0,
               action_weight: float = 1.0, target_weight: float = 1.0,
-              mask_action_with_trigger: bool = False, action_choices: Tensor | None = None
-              ) -> tuple[Tensor, dict[str, Tensor]]:
+              mask_action_with_trigger: bool = False, action_choices: Tensor | None = None,
+              totals: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
     """TFVT-HRI training loss.
 
     Args:
@@ -51,6 +51,11 @@ def tfvt_loss(output: TFVTOutput, labels: Mapping[str, Tensor], trigger_weight: 
         action_choices: optional (K+1, K+1) rows of soft targets per label
             (:func:`lobby_sim.expert.equivalent_action_distribution`): the action term is then
             the cross-entropy against row ``a`` instead of the one-hot label ``a``.
+        totals: optional (3,) counts of the *whole* batch when this is one part of it (data-
+            parallel training, :mod:`policies.train.data_parallel`): samples, positives, and
+            labelled (sample, person slot) pairs. Each term is then this part's sum divided by
+            the whole batch's count, so the parts' losses (and gradients) add up to the whole
+            batch's. None: this batch's own counts (the plain means).
 
     Returns:
         ``(total, parts)``: the scalar loss to minimise and a dict of detached scalars
@@ -59,9 +64,14 @@ def tfvt_loss(output: TFVTOutput, labels: Mapping[str, Tensor], trigger_weight: 
     y = labels["trigger"].to(output.trigger_logit.device, torch.float32).reshape(-1)
     action = labels["action"].to(output.action_logits.device, torch.long).reshape(-1)
     targets = labels["targets"].to(output.target_logits.device, torch.float32)
-
-    trigger = F.binary_cross_entropy_with_logits(output.trigger_logit, y)
-
+    # Only positives' valid person slots carry a target label.
+    w = output.target_mask.to(torch.float32) * y[:, None]
+    if totals is None:
+        totals = torch.stack([torch.tensor(float(y.numel())), y.sum().detach().cpu(),
+                              w.sum().detach().cpu()])
+    n_samples, n_pos, n_pairs = (float(t) for t in totals)
+    trigger = F.binary_cross_entropy_with_logits(output.trigger_logit, y,
+                                                 reduction="sum") / max(n_samples, 1.0)
     if action_choices is None:
         ce = F.cross_entropy(output.action_logits, action, reduction="none")  # (B,)
     else:
@@ -70,16 +80,12 @@ def tfvt_loss(output: TFVTOutput, labels: Mapping[str, Tensor], trigger_weight: 
         # where, not a product: excluded actions may have logp = -inf against a soft 0.
         ce = -torch.where(soft > 0, soft * logp, torch.zeros_like(logp)).sum(1)
     if mask_action_with_trigger:
-        act = (ce * y).sum() / y.sum().clamp_min(1.0)
+        act = (ce * y).sum() / max(n_pos, 1.0)
     else:
-        act = ce.mean()
-
-    # Only positives' valid person slots carry a target label.
-    w = output.target_mask.to(torch.float32) * y[:, None]
+        act = ce.sum() / max(n_samples, 1.0)
     bce = F.binary_cross_entropy_with_logits(output.target_logits, targets, reduction="none")
     # `where`, not a product: padding logits are -1e4, whose BCE against a stray 1 is 1e4.
-    tgt = torch.where(w > 0, bce, torch.zeros_like(bce)).sum() / w.sum().clamp_min(1.0)
-
+    tgt = torch.where(w > 0, bce, torch.zeros_like(bce)).sum() / max(n_pairs, 1.0)
     total = trigger_weight * trigger + action_weight * act + target_weight * tgt
     parts = {"total": total.detach(), "trigger": trigger.detach(), "action": act.detach(),
              "target": tgt.detach()}

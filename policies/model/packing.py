@@ -4,6 +4,13 @@ The TFVT model never runs padding tokens (DESIGN "Model": speed from not wasting
 module turns the ``(B, N, M)`` padding mask into a *layout*: the flat list of valid tokens the
 per-token layers run on, each sample's tokens padded to the batch's largest count for attention,
 and the frame-level block-causal masks combined with the padding mask.
+
+Attention pads each sample to the largest active count *of its group*: with
+:func:`build_grouped_layout` the samples of a batch are sorted by their token count and cut into
+a few length groups, each attended with its own padded length. On behaviour-cloning batches
+(1 to 78 valid tokens per 10-frame window, median 13) one padded length for all 64 samples made
+attention do ~8x the work its valid pairs need; it was ~30% of a training step. The outputs do
+not depend on the grouping (attention never mixes samples), only the work does.
 """
 
 from __future__ import annotations
@@ -115,6 +122,84 @@ def build_layout(mask: Tensor, mode: str) -> Layout:
     return Layout(bsz, length, n_query, src, sample, frame, slot, valid, pad_pos, key_ok,
                    frame_pad, q_sel, q_pos, q_self, _free(pad_pos, bsz * length),
                    _free(q_pos, bsz * n_query))
+
+
+class GroupedLayout(NamedTuple):
+    """A batch's tokens in length groups (built by :func:`build_grouped_layout`).
+
+    The n active tokens of all groups are stored flat, group after group; group g holds the
+    samples ``samples[g]`` (original batch indices, sorted by token count) and its tokens are
+    rows ``offsets[g] : offsets[g] + groups[g].src.numel()``. Within a group everything is as in
+    :class:`Layout` for that sub-batch.
+
+    Attributes:
+        groups: one :class:`Layout` per group (of its sub-batch).
+        samples: (B_g,) original sample indices of each group.
+        offsets: first flat row of each group's tokens.
+        q_offsets: first row of each group's latest-frame tokens in the concatenated query list.
+        src: (n,) flat index into the *original* B·N·M of each active token.
+        valid: (n,) bool, a real token.
+        frame: (n,) frame index of each active token.
+        order: (B,) for each original sample, its row in the groups' concatenated sample order;
+            None when there is one group in the original order (nothing to undo).
+    """
+
+    groups: list[Layout]
+    samples: list[Tensor]
+    offsets: list[int]
+    q_offsets: list[int]
+    src: Tensor
+    valid: Tensor
+    frame: Tensor
+    order: Tensor | None
+
+
+def length_groups(counts: Tensor, max_groups: int, min_size: int = 16) -> list[Tensor]:
+    """Split samples into at most ``max_groups`` groups of similar token count.
+
+    Args:
+        counts: (B,) active tokens per sample.
+        max_groups: upper bound on the groups (1 = the whole batch, in its order).
+        min_size: fewest samples per group (a tiny group costs more in calls than it saves).
+
+    Returns:
+        Index tensors, one per group, of equal size (±1), the samples sorted by count.
+    """
+    bsz = int(counts.numel())
+    n_groups = max(1, min(max_groups, bsz // max(min_size, 1)))
+    if n_groups == 1:
+        return [torch.arange(bsz, device=counts.device)]
+    order = torch.sort(counts, stable=True).indices
+    return list(torch.tensor_split(order, n_groups))
+
+
+def build_grouped_layout(mask: Tensor, mode: str, max_groups: int = 1) -> GroupedLayout:
+    """Token layout of a (B, N, M) mask in length groups (see :class:`GroupedLayout`).
+
+    Only ``"pack"`` is grouped (in the other modes every sample has the same count).
+    """
+    bsz, n_frames, n_slots = mask.shape
+    per = n_frames * n_slots
+    if mode != "pack" or max_groups <= 1:
+        lay = build_layout(mask, mode)
+        return GroupedLayout([lay], [torch.arange(bsz, device=mask.device)], [0], [0],
+                             lay.src, lay.valid, lay.frame, None)
+    groups = length_groups(mask.reshape(bsz, per).sum(dim=1), max_groups)
+    lays, offsets, q_offsets, srcs = [], [], [], []
+    n = n_q = 0
+    for idx in groups:
+        lay = build_layout(mask.index_select(0, idx), mode)
+        lays.append(lay)
+        offsets.append(n)
+        q_offsets.append(n_q)
+        srcs.append(idx.index_select(0, lay.src // per) * per + lay.src % per)
+        n += lay.src.numel()
+        n_q += lay.q_sel.numel()
+    order = torch.empty(bsz, dtype=torch.long, device=mask.device)
+    order[torch.cat(groups)] = torch.arange(bsz, device=mask.device)
+    return GroupedLayout(lays, groups, offsets, q_offsets, torch.cat(srcs),
+                         torch.cat([lay.valid for lay in lays]),
+                         torch.cat([lay.frame for lay in lays]), order)
 
 
 def _free(used: Tensor, n: int) -> Tensor:

@@ -47,9 +47,10 @@ from torch import Tensor, nn
 
 from lobby_sim.atomic_write import save_torch
 from policies.model.packing import (
+    GroupedLayout,
     Layout,
     attention_masks,
-    build_layout,
+    build_grouped_layout,
     place_rows,
     take_rows,
     trim_mode,
@@ -209,6 +210,25 @@ PRESETS: dict[str, TFVTConfig] = {
 }
 
 
+_DROPOUT_LEVELS = 32768  # resolution of the drop probability: int16 draws in [0, 2**15)
+
+
+def dropout(x: Tensor, p: float, training: bool) -> Tensor:
+    """Inverted dropout, as ``F.dropout``, with a cheaper random draw.
+
+    ``F.dropout`` draws its mask with ``bernoulli_``, which cost ~15% of a cpu-preset training
+    step on CPU (19 masks per step); an int16 draw compared with a threshold costs about half.
+    The drop probability is rounded to a multiple of 2^-15 (0.1 -> 0.100006) and the scale
+    matches the rounded probability, so the expectation is exact.
+    """
+    if not training or p <= 0.0:
+        return x
+    threshold = int(round(p * _DROPOUT_LEVELS))
+    keep = torch.empty(x.shape, dtype=torch.int16, device=x.device).random_(0, _DROPOUT_LEVELS)
+    scale = _DROPOUT_LEVELS / (_DROPOUT_LEVELS - threshold)
+    return x * (keep >= threshold).to(x.dtype).mul_(scale)
+
+
 def box_sin_embedding(boxes: Tensor, grid: int = 5) -> Tensor:
     """Sinusoidal box embedding of the public code (``get_bbox_pos_emb``, mode ``sin``).
 
@@ -292,42 +312,83 @@ class _PostLNBlock(nn.Module):
         self.fc2 = nn.Linear(ffn_dim, d_model)
         self.norm2 = nn.LayerNorm(d_model, eps=eps)
 
-    def forward(self, x: Tensor, lay: Layout, attn_mask: Tensor, last: bool = False) -> Tensor:
+    def forward(self, x: Tensor, lay: Layout | GroupedLayout, attn_mask: Tensor | list[Tensor],
+                last: bool = False) -> Tensor:
         """Apply the block to the active tokens.
 
         Args:
-            x: (n, d) active tokens, flat (see :class:`Layout`).
-            lay: the token layout.
+            x: (n, d) active tokens, flat (see :class:`Layout` / :class:`GroupedLayout`).
+            lay: the token layout; a :class:`GroupedLayout` attends each length group apart.
             attn_mask: (B, 1, L, L) bool (True = may attend) or float additive mask; with
-                ``last``, the (B, 1, S, L) mask of the latest frame's queries.
+                ``last``, the (B, 1, S, L) mask of the latest frame's queries. With a grouped
+                layout, one such mask per group.
             last: compute only the latest frame's tokens as queries (they still attend to every
                 key): the last block, whose other outputs nobody reads.
 
         Returns:
-            (n, d), or (n_q, d) with ``last`` (in ``lay.q_sel`` order).
+            (n, d), or (n_q, d) with ``last`` (each group's ``q_sel`` order, group after group).
         """
+        if isinstance(lay, Layout):
+            lay, attn_mask = _one_group(lay), [attn_mask]
         d = x.shape[1]
-        h = self.n_heads
-        dh = d // h
-        bsz, length = lay.batch, lay.length
+        w, b = self.qkv.weight, self.qkv.bias
         if not last:
-            qkv = place_rows(self.qkv(x), lay.pad_pos, bsz * length, lay.pad_free)
-            q, k, v = qkv.view(bsz, length, 3, h, dh).permute(2, 0, 3, 1, 4).unbind(0)
-            xq, out_pos, n_q = x, lay.pad_pos, length
+            xq = x
+            qkv = self.qkv(x)
+            parts = [self._attend(qkv.narrow(0, off, g.src.numel()), None, g, m)
+                     for g, off, m in zip(lay.groups, lay.offsets, attn_mask)]
         else:
-            xq, out_pos, n_q = take_rows(x, lay.q_sel), lay.q_pos, lay.n_query
-            w, b = self.qkv.weight, self.qkv.bias
-            q = place_rows(F.linear(xq, w[:d], b[:d]), out_pos, bsz * n_q, lay.q_free)
-            q = q.view(bsz, n_q, h, dh).transpose(1, 2)
-            kv = place_rows(F.linear(x, w[d:], b[d:]), lay.pad_pos, bsz * length, lay.pad_free)
-            k, v = kv.view(bsz, length, 2, h, dh).permute(2, 0, 3, 1, 4).unbind(0)
+            kv = F.linear(x, w[d:], b[d:])
+            xqs = [take_rows(x.narrow(0, off, g.src.numel()), g.q_sel)
+                   for g, off in zip(lay.groups, lay.offsets)]
+            xq = xqs[0] if len(xqs) == 1 else torch.cat(xqs)
+            q = F.linear(xq, w[:d], b[:d])
+            parts = [self._attend(kv.narrow(0, off, g.src.numel()),
+                                  q.narrow(0, q_off, g.q_sel.numel()), g, m)
+                     for g, off, q_off, m in zip(lay.groups, lay.offsets, lay.q_offsets,
+                                                 attn_mask)]
+        a = parts[0] if len(parts) == 1 else torch.cat(parts)
         p = self.dropout if self.training else 0.0
+        x = self.norm1(xq + dropout(self.proj(a), p, self.training))
+        m = self.fc2(dropout(F.gelu(self.fc1(x)), p, self.training))
+        return self.norm2(x + dropout(m, p, self.training))
+
+    def _attend(self, qkv: Tensor, q: Tensor | None, lay: Layout, attn_mask: Tensor) -> Tensor:
+        """Multi-head attention of one length group.
+
+        Args:
+            qkv: (n_g, 3d) projected queries, keys and values of the group's tokens, or with
+                ``q`` given, (n_g, 2d) keys and values only.
+            q: None, or (n_q, d) projected queries of the group's latest-frame tokens.
+            lay: the group's layout.
+            attn_mask: the group's mask (see :meth:`forward`).
+
+        Returns:
+            (n_g, d) or (n_q, d) attention outputs, before the output projection.
+        """
+        h = self.n_heads
+        bsz, length = lay.batch, lay.length
+        if q is None:
+            d = qkv.shape[1] // 3
+            qkv = place_rows(qkv, lay.pad_pos, bsz * length, lay.pad_free)
+            qh, k, v = qkv.view(bsz, length, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
+            out_pos, n_q = lay.pad_pos, length
+        else:
+            d = q.shape[1]
+            out_pos, n_q = lay.q_pos, lay.n_query
+            qh = place_rows(q, out_pos, bsz * n_q, lay.q_free).view(bsz, n_q, h, d // h)
+            qh = qh.transpose(1, 2)
+            kv = place_rows(qkv, lay.pad_pos, bsz * length, lay.pad_free)
+            k, v = kv.view(bsz, length, 2, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
         p_attn = self.attention_dropout if self.training else 0.0
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=p_attn)
-        a = take_rows(a.transpose(1, 2).reshape(bsz * n_q, d), out_pos)
-        x = self.norm1(xq + F.dropout(self.proj(a), p, self.training))
-        m = self.fc2(F.dropout(F.gelu(self.fc1(x)), p, self.training))
-        return self.norm2(x + F.dropout(m, p, self.training))
+        a = F.scaled_dot_product_attention(qh, k, v, attn_mask=attn_mask, dropout_p=p_attn)
+        return take_rows(a.transpose(1, 2).reshape(bsz * n_q, d), out_pos)
+
+
+def _one_group(lay: Layout) -> GroupedLayout:
+    """A plain layout as a grouped one with a single group in the batch's order."""
+    return GroupedLayout([lay], [torch.arange(lay.batch, device=lay.src.device)], [0], [0],
+                         lay.src, lay.valid, lay.frame, None)
 
 
 class TFVT(nn.Module):
@@ -391,6 +452,9 @@ class TFVT(nn.Module):
             nn.Linear(c.text_dim + 2 * c.action_emb_dim, d), nn.GELU(), nn.Linear(d, d))
         self.null_action = nn.Parameter(torch.randn(d) * 0.02)
         self._phi_cache: tuple[tuple[int, ...], Tensor] | None = None
+        #: Length groups attention splits a batch into (:mod:`policies.model.packing`); changes
+        #: the work, not the outputs. 1 = one padded length for the whole batch.
+        self.attention_groups = 4
 
     # ------------------------------------------------------------------ action encoder
     @property
@@ -481,7 +545,7 @@ class TFVT(nn.Module):
         dev = self.token_proj.weight.device
         mask = (mask if mask.dtype == torch.bool else mask != 0).to(dev)
         classes = obs["classes"].to(dev)
-        lay = build_layout(mask, trim_mode(trim))
+        lay = build_grouped_layout(mask, trim_mode(trim), self.attention_groups)
         valid = lay.valid.unsqueeze(-1)  # (n, 1)
 
         def take(x: Tensor) -> Tensor:
@@ -498,7 +562,7 @@ class TFVT(nn.Module):
             if c.visual_scale != 1.0:
                 v = v * c.visual_scale
             if c.visual_dropout and self.training:
-                v = F.dropout(v, c.visual_dropout)
+                v = dropout(v, c.visual_dropout, True)
             parts.append(v)
         if c.use_position:
             b = torch.where(valid, take(obs["boxes"]).to(torch.float32), zero)
@@ -510,30 +574,27 @@ class TFVT(nn.Module):
         # Relative frame ids: frame n of an N-frame window gets E[n + history - N] (0-based), so
         # the latest frame always gets the last embedding, even for a shorter window.
         fe = self.frame_emb.index_select(0, lay.frame + (c.history - n_frames))  # (n, d)
-        full_mask, last_mask = attention_masks(lay)
+        masks = [attention_masks(g) for g in lay.groups]
 
         n_blocks = len(self.blocks)
         for i, block in enumerate(self.blocks):
             last = i == n_blocks - 1 and not return_tokens
-            x = block(x + fe, lay, last_mask if last else full_mask, last=last)
-        h_last = x if not return_tokens else x.index_select(0, lay.q_sel)  # (n_q, d)
-        q_valid = lay.valid.index_select(0, lay.q_sel)  # (n_q,)
-        q_sample = lay.sample.index_select(0, lay.q_sel)
+            x = block(x + fe, lay, [m[1] if last else m[0] for m in masks], last=last)
+        if return_tokens:
+            q_sel = torch.cat([g.q_sel + off for g, off in zip(lay.groups, lay.offsets)])
+            h_last = x.index_select(0, q_sel)
+        else:
+            h_last = x  # (n_q, d), group after group
 
-        # eq. 4: max-pool over valid latest-frame tokens; a learned vector when there are none.
-        neg = torch.finfo(h_last.dtype).min
-        grid = place_rows(h_last.masked_fill(~q_valid.unsqueeze(-1), neg), lay.q_pos,
-                      bsz * lay.n_query, lay.q_free, fill=neg)
-        pooled = grid.view(bsz, lay.n_query, c.d_model).amax(dim=1)
+        outs = [self._latest_frame(h_last.narrow(0, q_off, g.q_sel.numel()), g, n_slots)
+                for g, q_off in zip(lay.groups, lay.q_offsets)]
+        pooled, slot_outputs, slot_valid = (
+            parts_[0] if len(outs) == 1 else torch.cat(parts_) for parts_ in zip(*outs))
+        if lay.order is not None:  # back to the batch's order
+            pooled, slot_outputs = take_rows(pooled, lay.order), take_rows(slot_outputs, lay.order)
+            slot_valid = slot_valid.index_select(0, lay.order)
         any_valid = mask[:, -1].any(dim=1, keepdim=True)
         pooled = torch.where(any_valid, pooled, self.empty_pool.expand_as(pooled))
-
-        # The latest frame's outputs by slot (B, M, d); slots that are not valid stay zero.
-        where = q_sample * n_slots + lay.slot.index_select(0, lay.q_sel)
-        slot_outputs = h_last.new_zeros(bsz * n_slots, c.d_model).index_copy_(
-            0, where, h_last * q_valid.unsqueeze(-1)).view(bsz, n_slots, c.d_model)
-        slot_valid = q_valid.new_zeros(bsz * n_slots).index_copy_(0, where, q_valid).view(
-            bsz, n_slots)
         target_mask = mask[:, -1] & (classes[:, -1] == 1)
 
         tokens = None
@@ -541,6 +602,35 @@ class TFVT(nn.Module):
             tokens = x.new_zeros(bsz * n_frames * n_slots, c.d_model).index_copy_(
                 0, lay.src, x * valid).view(bsz, n_frames, n_slots, c.d_model)
         return SceneEncoding(pooled, slot_outputs, slot_valid, target_mask, tokens)
+
+    def _latest_frame(self, h_last: Tensor, lay: Layout, n_slots: int
+                      ) -> tuple[Tensor, Tensor, Tensor]:
+        """Pooled vector and per-slot outputs of one length group's latest-frame tokens.
+
+        Args:
+            h_last: (n_q, d) the group's latest-frame token outputs, in ``lay.q_sel`` order.
+            lay: the group's layout.
+            n_slots: M.
+
+        Returns:
+            ``pooled`` (B_g, d): eq. 4's max-pool over the valid latest-frame tokens (the float
+            minimum where a sample has none; the caller puts the learned vector there),
+            ``slot_outputs`` (B_g, M, d) (zeros where not valid), ``slot_valid`` (B_g, M) bool.
+        """
+        d = self.config.d_model
+        q_valid = lay.valid.index_select(0, lay.q_sel)  # (n_q,)
+        q_sample = lay.sample.index_select(0, lay.q_sel)
+        neg = torch.finfo(h_last.dtype).min
+        grid = place_rows(h_last.masked_fill(~q_valid.unsqueeze(-1), neg), lay.q_pos,
+                          lay.batch * lay.n_query, lay.q_free, fill=neg)
+        pooled = grid.view(lay.batch, lay.n_query, d).amax(dim=1)
+        # The latest frame's outputs by slot (B_g, M, d); slots that are not valid stay zero.
+        where = q_sample * n_slots + lay.slot.index_select(0, lay.q_sel)
+        slot_outputs = h_last.new_zeros(lay.batch * n_slots, d).index_copy_(
+            0, where, h_last * q_valid.unsqueeze(-1)).view(lay.batch, n_slots, d)
+        slot_valid = q_valid.new_zeros(lay.batch * n_slots).index_copy_(0, where, q_valid).view(
+            lay.batch, n_slots)
+        return pooled, slot_outputs, slot_valid
 
     # ------------------------------------------------------------------ checkpoints
     def save_checkpoint(self, path: str | os.PathLike, extra: Mapping[str, Any] | None = None

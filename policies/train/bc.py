@@ -28,13 +28,14 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Subset
 
 from lobby_sim.actions import ActionLibrary
 from lobby_sim.atomic_write import json_safe, save_figure, save_json
 from policies.common.metrics import average_precision
 from policies.model.losses import tfvt_loss
 from policies.model.tfvt import TFVT
+from policies.train.data_parallel import Group, run_parallel, usable_cores
 
 __all__ = ["BCConfig", "action_choices", "collate", "evaluate", "train_bc"]
 
@@ -65,7 +66,13 @@ class BCConfig:
         num_workers: DataLoader worker processes (0 = load in the main process).
         grad_clip: max global gradient norm, or None for no clipping.
         num_threads: torch intra-op threads during training (None leaves torch's setting);
-            restored afterwards. 2 suits the 2-core machines this project runs on.
+            restored afterwards. Only with ``processes == 1``: each data-parallel process
+            uses one thread.
+        processes: data-parallel training processes (:mod:`policies.train.data_parallel`):
+            each runs half (a 1/processes share) of every batch on one thread and the
+            gradients are summed, so the result is the one-process result (dropout masks
+            aside). ``0`` = one per usable core, at most 2 (a small model scales no further
+            on CPU).
         val_batch_size: batch size of validation (None = 2 × batch_size).
         select_by: ``"val_loss"`` (lowest) or ``"val_trigger_ap"`` (highest) picks ``best.pt``.
         trim: token trimming mode passed to :meth:`TFVT.forward`.
@@ -86,6 +93,7 @@ class BCConfig:
     num_workers: int = 0
     grad_clip: float | None = 1.0
     num_threads: int | None = None
+    processes: int = 1
     val_batch_size: int | None = None
     select_by: str = "val_loss"
     trim: bool | str = True
@@ -95,6 +103,8 @@ class BCConfig:
     def __post_init__(self) -> None:
         if self.epochs < 0 or self.batch_size < 1 or self.lr <= 0:
             raise ValueError("epochs >= 0, batch_size >= 1 and lr > 0 are required")
+        if self.processes < 0:
+            raise ValueError(f"processes must be >= 0 (0 = one per core), got {self.processes}")
         if self.select_by not in ("val_loss", "val_trigger_ap"):
             raise ValueError(f"select_by must be 'val_loss' or 'val_trigger_ap', got "
                              f"{self.select_by!r}")
@@ -175,7 +185,7 @@ def _seed_worker(worker_id: int) -> None:
 
 def evaluate(model: TFVT, dataset: Dataset, batch_size: int = 128, trigger_weight: float = 5.0,
              device: str | torch.device = "cpu", num_workers: int = 0, trim: bool | str = True,
-             progress: bool = False) -> dict[str, float]:
+             progress: bool = False, group: Group | None = None) -> dict[str, float]:
     """Loss parts and trigger quality of ``model`` on ``dataset`` (no gradients, eval mode).
 
     Args:
@@ -187,17 +197,25 @@ def evaluate(model: TFVT, dataset: Dataset, batch_size: int = 128, trigger_weigh
         num_workers: DataLoader workers.
         trim: token trimming mode.
         progress: show a tqdm bar.
+        group: with a data-parallel group, each process scores every ``world``-th sample and
+            all get the whole set's figures.
 
     Returns:
-        ``loss``, ``trigger``, ``action``, ``target`` (sample-weighted means of the loss parts),
+        ``loss``, ``trigger``, ``action``, ``target`` (the loss parts' means over the whole set:
+        trigger and action over samples, target over the positives' person slots),
         ``trigger_ap`` (nan without positives), ``trigger_acc`` (at σ(ŷ) >= 0.5), ``n``.
     """
     from tqdm.auto import tqdm
 
     device = torch.device(device)
+    group = group or Group()
+    if group.world > 1:
+        dataset = Subset(dataset, range(group.rank, len(dataset), group.world))
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate,
                         num_workers=num_workers)
-    sums = {"loss": 0.0, "trigger": 0.0, "action": 0.0, "target": 0.0}
+    # Sums over samples (and labelled person slots), divided once at the end: the figures do
+    # not depend on how the set was cut into batches or shared out between processes.
+    sums = {"trigger": 0.0, "action": 0.0, "target": 0.0, "pairs": 0.0}
     scores, labels = [], []
     n = 0
     was_training = model.training
@@ -207,17 +225,25 @@ def evaluate(model: TFVT, dataset: Dataset, batch_size: int = 128, trigger_weigh
             for batch in tqdm(loader, desc="val", leave=False, disable=not progress):
                 batch = _to(batch, device)
                 out = model(batch, trim=trim)
-                _, parts = tfvt_loss(out, batch, trigger_weight=trigger_weight)
-                b = int(out.trigger_logit.shape[0])
-                sums["loss"] += float(parts["total"]) * b
+                _, parts = tfvt_loss(out, batch, trigger_weight=trigger_weight,
+                                     totals=torch.ones(3))
                 for k in ("trigger", "action", "target"):
-                    sums[k] += float(parts[k]) * b
+                    sums[k] += float(parts[k])
+                sums["pairs"] += float((out.target_mask.float() * batch["trigger"][:, None]).sum())
                 scores.append(torch.sigmoid(out.trigger_logit).cpu().numpy())
                 labels.append(batch["trigger"].cpu().numpy())
-                n += b
+                n += int(out.trigger_logit.shape[0])
     finally:
         model.train(was_training)
-    res = {k: v / max(n, 1) for k, v in sums.items()}
+    if group.world > 1:
+        parts = group.gather((sums, n, scores, labels))
+        sums = {k: sum(p[0][k] for p in parts) for k in sums}
+        n = sum(p[1] for p in parts)
+        scores = [a for p in parts for a in p[2]]
+        labels = [a for p in parts for a in p[3]]
+    res = {"trigger": sums["trigger"] / max(n, 1), "action": sums["action"] / max(n, 1),
+           "target": sums["target"] / max(sums["pairs"], 1.0)}
+    res = {"loss": trigger_weight * res["trigger"] + res["action"] + res["target"], **res}
     if n:
         s, y = np.concatenate(scores), np.concatenate(labels) > 0.5
         res["trigger_ap"] = average_precision(s, y)
@@ -285,6 +311,7 @@ def train_bc(model: TFVT, train_dataset: Dataset, val_dataset: Dataset | None,
     Args:
         model: the TFVT model to train (in place).
         train_dataset: yields sample dicts (see :func:`collate`); may have ``set_epoch(e)``.
+            With ``cfg.processes > 1`` it (and ``val_dataset``) must pickle.
         val_dataset: validation set, evaluated after every epoch (None: no validation; then
             ``best.pt`` follows the training loss).
         out_dir: output directory (created).
@@ -297,121 +324,158 @@ def train_bc(model: TFVT, train_dataset: Dataset, val_dataset: Dataset | None,
 
     Returns:
         ``history`` (list of per-epoch dicts), ``best_epoch``, ``best_value`` (of
-        ``cfg.select_by``), ``resumed_from_epoch`` (None if fresh), and the paths ``best_path``,
-        ``last_path``, ``history_path``, ``plot_path``.
+        ``cfg.select_by``), ``resumed_from_epoch`` (None if fresh), ``processes``, and the paths
+        ``best_path``, ``last_path``, ``history_path``, ``plot_path``.
     """
+    cfg = cfg or BCConfig()
+    world = cfg.processes or min(2, usable_cores())
+    os.makedirs(os.fspath(out_dir), exist_ok=True)
+    old_threads = torch.get_num_threads()
+    if cfg.num_threads and world == 1:
+        torch.set_num_threads(cfg.num_threads)
+    try:
+        result = run_parallel(world, _fit, (model, train_dataset, val_dataset, os.fspath(out_dir),
+                                            cfg, resume, library), {"on_epoch": on_epoch})
+    finally:
+        torch.set_num_threads(old_threads)
+    return {**result, "processes": world}
+
+
+def _rank_batches(n: int, batch_size: int, gen: torch.Generator, group: Group
+                  ) -> list[list[int]]:
+    """This process's share of each shuffled batch: every ``world``-th sample of it."""
+    perm = torch.randperm(n, generator=gen).tolist()
+    return [perm[i:i + batch_size][group.rank::group.world] for i in range(0, n, batch_size)]
+
+
+def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset | None,
+         out: str, cfg: BCConfig, resume: bool, library: ActionLibrary | None,
+         on_epoch: Callable[[dict[str, Any]], bool | None] | None = None) -> dict[str, Any]:
+    """The training loop of :func:`train_bc` on one process of ``group``."""
     from tqdm.auto import tqdm
 
-    cfg = cfg or BCConfig()
-    out = os.fspath(out_dir)
-    os.makedirs(out, exist_ok=True)
     paths = {k: os.path.join(out, f) for k, f in (("best_path", "best.pt"),
                                                   ("last_path", "last.pt"),
                                                   ("history_path", "history.json"),
                                                   ("plot_path", "loss_curve.png"))}
     device = torch.device(cfg.device)
-    old_threads = torch.get_num_threads()
-    if cfg.num_threads:
-        torch.set_num_threads(cfg.num_threads)
-    try:
-        model.to(device)
-        opt = _adam(model, cfg)
-        choices = action_choices(model, cfg.action_targets, library)
-        choices = None if choices is None else choices.to(device)
-        history: list[dict[str, Any]] = []
-        best_value: float | None = None
-        best_epoch: int | None = None
-        start_epoch = 0
-        resumed_from = None
-        if resume and os.path.exists(paths["last_path"]):
-            state = torch.load(paths["last_path"], map_location=device, weights_only=True)
-            if state.get("config") != model.config.to_dict():
-                raise ValueError(f"{paths['last_path']} was written for another model config")
-            model.load_state_dict(state["state_dict"])
-            extra = state["extra"]
-            opt.load_state_dict(extra["optimizer"])
-            history = list(extra["history"])
-            best_value, best_epoch = extra["best_value"], extra["best_epoch"]
-            start_epoch = int(extra["epoch"]) + 1
-            resumed_from = int(extra["epoch"])
+    show = cfg.progress and group.main
+    model.to(device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = _adam(model, cfg)
+    choices = action_choices(model, cfg.action_targets, library)
+    choices = None if choices is None else choices.to(device)
+    history: list[dict[str, Any]] = []
+    best_value: float | None = None
+    best_epoch: int | None = None
+    start_epoch = 0
+    resumed_from = None
+    if resume and os.path.exists(paths["last_path"]):
+        state = torch.load(paths["last_path"], map_location=device, weights_only=True)
+        if state.get("config") != model.config.to_dict():
+            raise ValueError(f"{paths['last_path']} was written for another model config")
+        model.load_state_dict(state["state_dict"])
+        extra = state["extra"]
+        opt.load_state_dict(extra["optimizer"])
+        history = list(extra["history"])
+        best_value, best_epoch = extra["best_value"], extra["best_epoch"]
+        start_epoch = int(extra["epoch"]) + 1
+        resumed_from = int(extra["epoch"])
+    if group.main:
         save_json(os.path.join(out, "bc_config.json"),
                   {"bc": dataclasses.asdict(cfg), "model": model.config.to_dict()}, indent=2)
 
-        val_bs = cfg.val_batch_size or 2 * cfg.batch_size
-        for epoch in range(start_epoch, cfg.epochs):
-            t0 = time.perf_counter()
-            if hasattr(train_dataset, "set_epoch"):
-                train_dataset.set_epoch(epoch)
-            seed = _epoch_seed(cfg.seed, epoch)
-            torch.manual_seed(seed)
-            gen = torch.Generator().manual_seed(seed)
-            loader = DataLoader(train_dataset, batch_size=cfg.batch_size, shuffle=True,
-                                generator=gen, collate_fn=collate, num_workers=cfg.num_workers,
-                                worker_init_fn=_seed_worker if cfg.num_workers else None)
-            model.train()
-            sums = {"loss": 0.0, "trigger": 0.0, "action": 0.0, "target": 0.0}
-            correct = n = 0
-            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False,
-                       disable=not cfg.progress)
-            for batch in bar:
-                batch = _to(batch, device)
-                output = model(batch, trim=cfg.trim)
-                loss, parts = tfvt_loss(output, batch, trigger_weight=cfg.trigger_weight,
-                                        action_choices=choices)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.grad_clip is not None:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                opt.step()
-                b = int(output.trigger_logit.shape[0])
-                n += b
-                sums["loss"] += float(parts["total"]) * b
-                for k in ("trigger", "action", "target"):
-                    sums[k] += float(parts[k]) * b
-                with torch.no_grad():
-                    correct += int(((output.trigger_logit >= 0) == (batch["trigger"] > 0.5))
-                                   .sum())
-                bar.set_postfix(loss=f"{float(parts['total']):.3f}")
-            train_time = time.perf_counter() - t0
-            entry: dict[str, Any] = {
-                "epoch": epoch,
-                "train_loss": sums["loss"] / max(n, 1),
-                "train_trigger": sums["trigger"] / max(n, 1),
-                "train_action": sums["action"] / max(n, 1),
-                "train_target": sums["target"] / max(n, 1),
-                "train_trigger_acc": correct / max(n, 1),
-                "train_samples": n,
-                "train_time_s": train_time,
-                "train_samples_per_s": n / train_time if train_time > 0 else float("nan"),
-            }
-            if val_dataset is not None:
-                val = evaluate(model, val_dataset, batch_size=val_bs,
-                               trigger_weight=cfg.trigger_weight, device=device,
-                               num_workers=cfg.num_workers, trim=cfg.trim,
-                               progress=cfg.progress)
-                entry.update({f"val_{k}": v for k, v in val.items() if k != "n"})
-                value = val["loss"] if cfg.select_by == "val_loss" else val["trigger_ap"]
-                if not math.isfinite(value):
-                    value = math.inf if cfg.select_by == "val_loss" else -math.inf
-            else:
-                value = entry["train_loss"] if cfg.select_by == "val_loss" else -entry["train_loss"]
-            entry["time_s"] = time.perf_counter() - t0
-            entry = json_safe(entry)  # NaN -> None, so a resumed history equals a fresh one
-            history.append(entry)
-            if _is_better(cfg.select_by, value, best_value):
-                best_value, best_epoch = value, epoch
-                model.save_checkpoint(paths["best_path"], extra={"epoch": epoch, "metrics": entry})
+    val_bs = cfg.val_batch_size or 2 * cfg.batch_size
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        if hasattr(train_dataset, "set_epoch"):
+            train_dataset.set_epoch(epoch)
+        seed = _epoch_seed(cfg.seed, epoch)
+        # Dropout: each process its own stream (rank 0's is the one-process stream).
+        torch.manual_seed(seed + 7_919 * group.rank)
+        gen = torch.Generator().manual_seed(seed)
+        # The same shuffled batches whatever the number of processes; each takes its share.
+        loader = DataLoader(train_dataset, collate_fn=collate, num_workers=cfg.num_workers,
+                            batch_sampler=_rank_batches(len(train_dataset), cfg.batch_size, gen,
+                                                        group),
+                            worker_init_fn=_seed_worker if cfg.num_workers else None)
+        model.train()
+        sums = torch.zeros(6, dtype=torch.float64)  # loss, trigger, action, target, correct, n
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False,
+                   disable=not show)
+        for batch in bar:
+            batch = _to(batch, device)
+            output = model(batch, trim=cfg.trim)
+            totals = None
+            if group.world > 1:
+                w = output.target_mask.to(torch.float32) * batch["trigger"][:, None]
+                totals = group.all_sum(torch.stack([
+                    torch.tensor(float(batch["trigger"].numel())),
+                    batch["trigger"].sum().cpu(), w.sum().cpu()]))
+            loss, parts = tfvt_loss(output, batch, trigger_weight=cfg.trigger_weight,
+                                    action_choices=choices, totals=totals)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            group.sum_gradients(params)
+            if cfg.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            b = int(output.trigger_logit.shape[0])
+            whole = b if totals is None else float(totals[0])
+            with torch.no_grad():
+                correct = int(((output.trigger_logit >= 0) == (batch["trigger"] > 0.5)).sum())
+            # This process's share of the batch means (they add up over the group).
+            sums += torch.tensor([float(parts["total"]) * whole, float(parts["trigger"]) * whole,
+                                  float(parts["action"]) * whole,
+                                  float(parts["target"]) * whole, correct, b],
+                                 dtype=torch.float64)
+            bar.set_postfix(loss=f"{float(parts['total']):.3f}")
+        group.all_sum(sums)
+        train_time = time.perf_counter() - t0
+        n = int(sums[5])
+        entry: dict[str, Any] = {
+            "epoch": epoch,
+            "train_loss": float(sums[0]) / max(n, 1),
+            "train_trigger": float(sums[1]) / max(n, 1),
+            "train_action": float(sums[2]) / max(n, 1),
+            "train_target": float(sums[3]) / max(n, 1),
+            "train_trigger_acc": float(sums[4]) / max(n, 1),
+            "train_samples": n,
+            "train_time_s": train_time,
+            "train_samples_per_s": n / train_time if train_time > 0 else float("nan"),
+        }
+        if val_dataset is not None:
+            val = evaluate(model, val_dataset, batch_size=val_bs,
+                           trigger_weight=cfg.trigger_weight, device=device,
+                           num_workers=cfg.num_workers, trim=cfg.trim, progress=show,
+                           group=group)
+            entry.update({f"val_{k}": v for k, v in val.items() if k != "n"})
+            value = val["loss"] if cfg.select_by == "val_loss" else val["trigger_ap"]
+            if not math.isfinite(value):
+                value = math.inf if cfg.select_by == "val_loss" else -math.inf
+        else:
+            value = entry["train_loss"] if cfg.select_by == "val_loss" else -entry["train_loss"]
+        entry["time_s"] = time.perf_counter() - t0
+        entry = json_safe(entry)  # NaN -> None, so a resumed history equals a fresh one
+        history.append(entry)
+        improved = _is_better(cfg.select_by, value, best_value)
+        if improved:
+            best_value, best_epoch = value, epoch
+        stop = False
+        if group.main:
+            if improved:
+                model.save_checkpoint(paths["best_path"], extra={"epoch": epoch,
+                                                                 "metrics": entry})
             model.save_checkpoint(paths["last_path"], extra={
                 "epoch": epoch, "optimizer": opt.state_dict(), "history": history,
                 "best_value": best_value, "best_epoch": best_epoch,
                 "bc_config": dataclasses.asdict(cfg)})
             save_json(paths["history_path"], history, indent=2)
-            if on_epoch is not None and on_epoch(entry):
-                break
-        if history:
-            # Once at the end: rendering costs far more than a small model's epoch.
-            _plot(history, paths["plot_path"])
-    finally:
-        torch.set_num_threads(old_threads)
+            stop = bool(on_epoch is not None and on_epoch(entry))
+        if group.broadcast(stop):
+            break
+    if history and group.main:
+        # Once at the end: rendering costs far more than a small model's epoch.
+        _plot(history, paths["plot_path"])
     return {"history": history, "best_epoch": best_epoch, "best_value": best_value,
             "resumed_from_epoch": resumed_from, **paths}

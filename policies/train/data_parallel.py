@@ -1,0 +1,187 @@
+"""Data-parallel behaviour cloning over a few processes of one machine, one thread each.
+
+Why processes and not threads: the cpu preset's layers are small (a 64-sample batch holds ~1,200
+valid tokens of width 128), so torch's intra-op threads scale poorly on them (2 threads trained
+~1.25x faster than 1), and when another process takes one of the two cores, every one of a
+step's hundreds of parallel regions waits for the descheduled thread: training fell from ~300 to
+~20 samples/s. Two single-threaded processes each run half of every batch and add their
+gradients once per step; when a core is taken they slow down to the share of the machine they
+get, nothing more.
+
+The result is the single-process result: each process's loss terms are its sums divided by the
+*whole* batch's counts (:func:`policies.model.losses.tfvt_loss`'s ``totals``), the gradients are
+summed, and a parameter that no process used keeps ``grad = None`` (Adam then skips it, as in one
+process). Only dropout differs: each process draws its own masks.
+
+The calling process is rank 0 (it keeps the model, writes the files, calls the callbacks and
+shows the progress bars); the others are started with ``spawn`` and get their own copy of the
+model, the datasets and the settings by pickling (:class:`envs.dataset.EpisodeDataset` pickles
+as its path).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import pickle
+import shutil
+import tempfile
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from datetime import timedelta
+from typing import Any
+
+import torch
+import torch.distributed as dist
+
+__all__ = ["Group", "run_parallel", "usable_cores"]
+
+TIMEOUT = timedelta(minutes=30)
+"""How long a collective may wait for a peer (a validation pass of a large run included)."""
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask, where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+@dataclass
+class Group:
+    """This process's place in a data-parallel group (``world == 1``: training alone).
+
+    Attributes:
+        rank: 0 for the calling process, 1.. for the spawned ones.
+        world: number of processes.
+    """
+
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        """Whether this process writes files, reports progress and calls back."""
+        return self.rank == 0
+
+    def all_sum(self, tensor: torch.Tensor) -> torch.Tensor:
+        """``tensor`` summed over the group, in place (returned for chaining)."""
+        if self.world > 1:
+            dist.all_reduce(tensor, op=dist.ReduceOp.SUM)
+        return tensor
+
+    def gather(self, obj: Any) -> list[Any]:
+        """Every process's ``obj``, in rank order (picklable objects)."""
+        if self.world == 1:
+            return [obj]
+        out: list[Any] = [None] * self.world
+        dist.all_gather_object(out, obj)
+        return out
+
+    def broadcast(self, obj: Any) -> Any:
+        """Rank 0's ``obj``, on every process."""
+        if self.world == 1:
+            return obj
+        box = [obj]
+        dist.broadcast_object_list(box, src=0)
+        return box[0]
+
+    def sum_gradients(self, params: Sequence[torch.nn.Parameter]) -> None:
+        """Add up the gradients of ``params`` over the group, in one collective.
+
+        A parameter with no gradient in any process keeps ``grad = None``.
+        """
+        if self.world == 1:
+            return
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+        flags = torch.tensor([p.grad is not None for p in params], dtype=torch.float32)
+        flat = torch.cat([g.reshape(-1) for g in grads] + [flags])
+        dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+        used = flat[-len(params):] > 0
+        offset = 0
+        for p, g, ok in zip(params, grads, used.tolist()):
+            n = g.numel()
+            if ok:
+                p.grad = flat[offset:offset + n].view_as(p).clone()
+            else:
+                p.grad = None
+            offset += n
+
+
+def _child(rank: int, world: int, store: str, payload: bytes, errors: Any) -> None:
+    """Entry point of a spawned rank: join the group, run ``fn(group, *args)``, leave."""
+    torch.set_num_threads(1)
+    try:
+        fn, args = pickle.loads(payload)
+        dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank,
+                                world_size=world, timeout=TIMEOUT)
+        try:
+            fn(Group(rank, world), *args)
+        finally:
+            dist.destroy_process_group()
+    except BaseException as exc:  # noqa: BLE001 - reported to rank 0, then re-raised
+        errors.put(f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+        raise
+
+
+def run_parallel(world: int, fn: Callable[..., Any], args: tuple,
+                 main_kwargs: dict[str, Any] | None = None) -> Any:
+    """Run ``fn(group, *args)`` on ``world`` processes, this one being rank 0.
+
+    ``fn`` and ``args`` must be picklable (the other ranks are spawned); ``main_kwargs`` are
+    passed to rank 0 only (callbacks, which need not pickle). Rank 0's return value is
+    returned. This process uses one thread while the group runs (restored afterwards).
+
+    Raises:
+        RuntimeError: another rank failed (its error and traceback in the message), or an
+            error of rank 0 itself.
+    """
+    main_kwargs = main_kwargs or {}
+    if world <= 1:
+        return fn(Group(), *args, **main_kwargs)
+    if dist.is_initialized():
+        raise RuntimeError("data-parallel training inside another process group is not "
+                           "supported: use processes=1")
+    tmp = tempfile.mkdtemp(prefix="lobby-sim-dp-")
+    store = os.path.join(tmp, "store")
+    ctx = mp.get_context("spawn")
+    errors = ctx.SimpleQueue()
+    # Plain pickle, not multiprocessing's: that one moves tensors to shared memory, so every
+    # process would update the same parameters.
+    payload = pickle.dumps((fn, args), protocol=pickle.HIGHEST_PROTOCOL)
+    children = [ctx.Process(target=_child, args=(r, world, store, payload, errors),
+                            daemon=True, name=f"bc-rank-{r}") for r in range(1, world)]
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for c in children:
+            c.start()
+        dist.init_process_group("gloo", init_method=f"file://{store}", rank=0,
+                                world_size=world, timeout=TIMEOUT)
+        try:
+            result = fn(Group(0, world), *args, **main_kwargs)
+        except Exception as exc:
+            # A peer that failed first makes rank 0's collective fail: report the cause.
+            for c in children:
+                c.join(timeout=10)
+            if not errors.empty():
+                raise RuntimeError(f"data-parallel training: another process failed: "
+                                   f"{errors.get()}") from exc
+            raise
+        finally:
+            dist.destroy_process_group()
+        for c in children:
+            c.join()
+            if c.exitcode != 0:
+                detail = errors.get() if not errors.empty() else f"exit code {c.exitcode}"
+                raise RuntimeError(f"data-parallel training: process {c.name} failed: {detail}")
+        return result
+    finally:
+        for c in children:
+            if c.is_alive():
+                c.terminate()
+                c.join()
+        torch.set_num_threads(old_threads)
+        shutil.rmtree(tmp, ignore_errors=True)
