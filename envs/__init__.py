@@ -2,8 +2,10 @@
 
 Ids: ``LobbyGreeting-v0`` (kwargs ``scenario``, ``history``, ``render_mode``, ``overrides``,
 ``actions``) and one id per scenario preset: ``LobbyGreeting-ALobby-v0``,
-``LobbyGreeting-BLobby-v0``. Their entry point is :func:`envs.lobby_env.make_env`, which
-returns a :class:`LobbyGreetingEnv`.
+``LobbyGreeting-BLobby-v0``. The v1 ids ``LobbyGreeting-v1``, ``LobbyGreeting-ALobby-v1`` and
+``LobbyGreeting-BLobby-v1`` are the same with ``self_memory=True``: the observation also holds
+the robot's own interaction state (``addressed``, ``robot``; see :class:`LobbyGreetingEnv`).
+Their entry point is :func:`envs.lobby_env.make_env`, which returns a :class:`LobbyGreetingEnv`.
 """
 
 from __future__ import annotations
@@ -15,23 +17,32 @@ from envs.lobby_env import LobbyGreetingEnv
 PRESET_IDS: dict[str, str] = {
     "LobbyGreeting-ALobby-v0": "a_lobby",
     "LobbyGreeting-BLobby-v0": "b_lobby",
+    "LobbyGreeting-ALobby-v1": "a_lobby",
+    "LobbyGreeting-BLobby-v1": "b_lobby",
 }
-"""Registered id of each scenario preset."""
+"""Registered id of each scenario preset (v0 and v1, see :data:`SELF_MEMORY_IDS`)."""
 
-ENV_IDS: tuple[str, ...] = ("LobbyGreeting-v0", *PRESET_IDS)
+SELF_MEMORY_IDS: frozenset[str] = frozenset({
+    "LobbyGreeting-v1", "LobbyGreeting-ALobby-v1", "LobbyGreeting-BLobby-v1"})
+"""The ids registered with ``self_memory=True``."""
+
+ENV_IDS: tuple[str, ...] = ("LobbyGreeting-v0", "LobbyGreeting-ALobby-v0",
+                            "LobbyGreeting-BLobby-v0", "LobbyGreeting-v1",
+                            "LobbyGreeting-ALobby-v1", "LobbyGreeting-BLobby-v1")
 """Every id this package registers."""
 
 
 def _register() -> None:
-    if "LobbyGreeting-v0" not in registry:
-        register(id="LobbyGreeting-v0", entry_point="envs.lobby_env:make_env",
-                 kwargs={"scenario": "a_lobby"})
-    for env_id, scenario in PRESET_IDS.items():
-        if env_id not in registry:
-            register(id=env_id, entry_point="envs.lobby_env:make_env",
-                     kwargs={"scenario": scenario})
+    generic = {"LobbyGreeting-v0": "a_lobby", "LobbyGreeting-v1": "a_lobby"}
+    for env_id, scenario in {**generic, **PRESET_IDS}.items():
+        if env_id in registry:
+            continue
+        kwargs: dict = {"scenario": scenario}
+        if env_id in SELF_MEMORY_IDS:
+            kwargs["self_memory"] = True
+        register(id=env_id, entry_point="envs.lobby_env:make_env", kwargs=kwargs)
 
 
 _register()
 
-__all__ = ["ENV_IDS", "PRESET_IDS", "LobbyGreetingEnv"]
+__all__ = ["ENV_IDS", "PRESET_IDS", "SELF_MEMORY_IDS", "LobbyGreetingEnv"]

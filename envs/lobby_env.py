@@ -15,6 +15,7 @@ from lobby_sim.actions import ActionLibrary, default_library
 from lobby_sim.config import ScenarioConfig, load_scenario
 from lobby_sim.expert import SOCIAL_ZONE, ScriptedExpert
 from lobby_sim.responses import Response, ResponseModel, is_receptive, reward_terms
+from lobby_sim.self_memory import SelfMemory
 from lobby_sim.snapshot import CLASS_NAMES, CLASS_PERSON, WorldSnapshot
 from lobby_sim.tokens import TokenFrame, VisualTokenSensor
 from lobby_sim.world import World
@@ -71,6 +72,16 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
     x2, y2), ``classes (N, M) int64`` (0 padding, 1 person, 2 backpack, 3 handbag, 4 suitcase,
     5 tie, 6 cell phone), ``mask (N, M) int8`` (1 = valid token).
 
+    With ``self_memory=True`` (the v1 ids) the robot's own interaction state is added, in the
+    same order, as the robot itself knows it (:mod:`lobby_sim.self_memory`: re-identification
+    by appearance, no ground-truth ids, so with realistic misses and false matches):
+    ``addressed (N, M, 2) float32`` per token ``[match score, recency]`` (the cosine similarity
+    of the remembered person it was matched to, and ``exp(-(now - addressed time) / tau)``;
+    both 0 where no match, in padding and on non-person tokens) and ``robot (N, 2) float32``
+    ``[busy, exp(-(now - last action start) / tau)]`` (0 if it never started one); ``tau`` [s]
+    and the match threshold are in the scenario's ``self_memory`` section. Frames before the
+    episode start are zeros.
+
     ## Rewards
     The sum of the response terms (weights in the scenario's ``rewards``): per addressed person
     engage / acknowledge / ignore / annoyed; a missed opportunity when a receptive visitor
@@ -91,7 +102,8 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
     mapping of dotted-path scenario overrides, e.g. ``{"sensor.feature_dim": 64}``, also
     applied to a scenario given in ``reset(options={"config": ...})``),
     ``actions`` (path of an action-library CSV, or an ActionLibrary; default: the shipped one),
-    ``warmup`` [s].
+    ``warmup`` [s], ``self_memory`` (add the ``addressed`` and ``robot`` keys; default False,
+    True in the v1 ids).
 
     ``info``: ``expert_action`` (the scripted expert's label for this observation, in the
     action format), ``rewards``, ``token_person_ids`` / ``token_owner_ids`` (M,) (-1 = none),
@@ -113,6 +125,9 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
       its per-person cool-down now starts only when an action reaches the person, so while
       another policy acts the labels repeat at every step the expert would greet. Rollouts
       with the expert acting are unchanged, bit for bit.
+    * v1: 2026-12-17, the robot's own interaction state in the observation (``addressed``,
+      ``robot``; ``self_memory=True``). The v0 keys equal v0's bit for bit on the same seed and
+      actions: the memory draws no random numbers.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -125,10 +140,14 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         overrides: Mapping[str, Any] | None = None,
         actions: str | os.PathLike[str] | ActionLibrary | None = None,
         warmup: float = WARMUP_SECONDS,
+        self_memory: bool = False,
     ):
         if not isinstance(history, int) or history < 1:
             raise ValueError(f"history: expected a positive number of frames, got {history!r}")
         _check_render_mode(render_mode)
+        if not isinstance(self_memory, bool):
+            raise ValueError(f"self_memory: expected True or False, got {self_memory!r}")
+        self.self_memory = self_memory
         if overrides is not None and not isinstance(overrides, Mapping):
             raise ValueError("overrides: expected a mapping of dotted field -> value, e.g."
                              f" {{'sensor.feature_dim': 64}}, got a {type(overrides).__name__}")
@@ -205,6 +224,9 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
             "classes": spaces.Box(0, len(CLASS_NAMES) - 1, (n, m), np.int64),
             "mask": spaces.Box(0, 1, (n, m), np.int8),
         })
+        if self.self_memory:
+            obs["addressed"] = spaces.Box(0.0, 1.0, (n, m, 2), np.float32)
+            obs["robot"] = spaces.Box(0.0, 1.0, (n, 2), np.float32)
         return obs, spaces.MultiDiscrete([len(self.library)] + [2] * m)
 
     def _configure(self, cfg: ScenarioConfig) -> None:
@@ -214,6 +236,7 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         self.responses = ResponseModel(self.library)
         self._substeps = cfg.episode.sim_hz // cfg.episode.policy_hz
         self._dt = 1.0 / cfg.episode.sim_hz
+        self.memory = SelfMemory(cfg.self_memory, cfg.sensor.max_tokens)
 
     def _apply_options(self, options: Mapping[str, Any]) -> None:
         unknown = sorted(set(options) - {"config"})
@@ -251,6 +274,9 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         self._boxes = np.zeros((n, m, 4), np.float32)
         self._classes = np.zeros((n, m), np.int64)
         self._mask = np.zeros((n, m), np.int8)
+        self._addressed = np.zeros((n, m, 2), np.float32)
+        self._robot = np.zeros((n, 2), np.float32)
+        self.memory.reset()
         self._head = 0
         self.visitors: dict[int, dict[str, Any]] = {}
         self._responses: list[Response] = []
@@ -275,6 +301,11 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         person = (frame.classes == CLASS_PERSON) & (frame.person_ids >= 0)
         targets = [int(p) for p in frame.person_ids[target_slots & person]]
         self._started, self._had_target = True, bool(targets)
+        # The robot remembers the person tokens it addressed as it saw them (no ground truth:
+        # a false-positive "person" it addressed is remembered too).
+        if self.self_memory:
+            seen = target_slots & (frame.mask == 1) & (frame.classes == CLASS_PERSON)
+            self.memory.start_action(frame.features[seen], snap.time)
         self.world.start_robot_action(action_id, targets, self.library.duration(action_id))
         self._responses = self.responses.respond(snap, action_id, targets, self._response_rng)
         for r in self._responses:
@@ -369,6 +400,9 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         self._boxes[slot] = frame.boxes
         self._classes[slot] = frame.classes
         self._mask[slot] = frame.mask
+        if self.self_memory:
+            self._addressed[slot], self._robot[slot] = self.memory.observe(
+                frame.features, frame.classes, frame.mask, snap.time, snap.robot_busy)
         self._head = (slot + 1) % self.history
         self._order = (np.arange(self.history) + self._head) % self.history  # oldest first
         self._track_visitors(snap)
@@ -376,10 +410,14 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
 
     def _obs(self) -> ObsDict:
         o = self._order  # np.take copies: the caller may keep the observation
-        return {"features": np.take(self._features, o, axis=0),
-                "boxes": np.take(self._boxes, o, axis=0),
-                "classes": np.take(self._classes, o, axis=0),
-                "mask": np.take(self._mask, o, axis=0)}
+        obs = {"features": np.take(self._features, o, axis=0),
+               "boxes": np.take(self._boxes, o, axis=0),
+               "classes": np.take(self._classes, o, axis=0),
+               "mask": np.take(self._mask, o, axis=0)}
+        if self.self_memory:
+            obs["addressed"] = np.take(self._addressed, o, axis=0)
+            obs["robot"] = np.take(self._robot, o, axis=0)
+        return obs
 
     # ---------------------------------------------------------------------------------
     # visitor bookkeeping for the online metrics (success, annoyance, latency)

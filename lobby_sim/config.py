@@ -280,6 +280,28 @@ class EpisodeConfig:
 
 
 @dataclass(frozen=True)
+class SelfMemoryConfig:
+    """The robot's memory of whom it addressed (``lobby_sim.self_memory``; env v1 only).
+
+    Defaults calibrated on the sensor's features of a_lobby and b_lobby (numbers in the
+    ``lobby_sim.self_memory`` docstring).
+
+    Attributes:
+        tau: time constant of the recency ``exp(-(now - t) / tau)`` [s].
+        match_threshold: least cosine similarity of a token and a memory entry that
+            re-identifies the person, in (0, 1).
+        ema: weight of the new token's feature when a matched entry is refreshed, in [0, 1]
+            (0 = keep the feature seen when addressed).
+        forget_after: an entry no token matched for this long is dropped [s].
+    """
+
+    tau: float = 10.0
+    match_threshold: float = 0.6
+    ema: float = 0.3
+    forget_after: float = 30.0
+
+
+@dataclass(frozen=True)
 class ScenarioConfig:
     """A whole scenario.
 
@@ -293,6 +315,7 @@ class ScenarioConfig:
         sensor: camera and tokens.
         rewards: reward weights.
         episode: clocks.
+        self_memory: the robot's memory of whom it addressed (used by env v1).
     """
 
     name: str
@@ -304,6 +327,7 @@ class ScenarioConfig:
     sensor: SensorConfig = field(default_factory=SensorConfig)
     rewards: RewardConfig = field(default_factory=RewardConfig)
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+    self_memory: SelfMemoryConfig = field(default_factory=SelfMemoryConfig)
 
     def __post_init__(self) -> None:
         validate(self)
@@ -456,6 +480,16 @@ def validate(cfg: ScenarioConfig) -> None:
         _fail("episode", "positive sim_hz divisible by policy_hz", (ep.sim_hz, ep.policy_hz))
     if not 0 <= ep.start_hour[0] <= ep.start_hour[1] < 24:
         _fail("episode.start_hour", "(min, max) hours within [0, 24)", ep.start_hour)
+
+    mem = cfg.self_memory
+    for name in ("tau", "forget_after"):
+        if getattr(mem, name) <= 0:
+            _fail(f"self_memory.{name}", "a positive time [s]", getattr(mem, name))
+    if not 0 < mem.match_threshold < 1:
+        _fail("self_memory.match_threshold", "a cosine similarity in (0, 1)",
+              mem.match_threshold)
+    if not 0 <= mem.ema <= 1:
+        _fail("self_memory.ema", "a weight in [0, 1]", mem.ema)
 
 
 def _inside_room(lob: LobbyConfig, p: Vec2, margin: float) -> bool:

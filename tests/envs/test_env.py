@@ -38,14 +38,15 @@ ALLOWED_WARNINGS = frozenset({
     "A Box observation space maximum value is infinity. This is probably too high.",
     # SB3 guesses that rank-3 Boxes are images (`boxes` (N, M, 4) looks like 4 channels,
     # `features` (N, M, D) like D): they are tokens, read by TFVT's extractor, never by a CNN.
-    *(msg.format(key) for key in ("boxes", "features")
+    # v1's `addressed` (N, M, 2) is per-token state, not an image either.
+    *(msg.format(key) for key in ("boxes", "features", "addressed")
       for msg in (SB3_IMAGE_DTYPE, SB3_IMAGE_BOUNDS)),
     "The minimal resolution for an image is 36x36 for the default `CnnPolicy`. You might need to"
     " use a custom features extractor cf."
     " https://stable-baselines3.readthedocs.io/en/master/guide/custom_policy.html",
-    # `classes` and `mask` are (frames x tokens), as DESIGN.md specifies; SB3 only warns that
-    # its default CNN/MLP extractors would not know them.
-    *(SB3_UNCONVENTIONAL.format(key) for key in ("classes", "mask")),
+    # `classes` and `mask` are (frames x tokens), as DESIGN.md specifies, and v1's `robot`
+    # (frames x 2); SB3 only warns that its default CNN/MLP extractors would not know them.
+    *(SB3_UNCONVENTIONAL.format(key) for key in ("classes", "mask", "robot")),
 })
 
 
