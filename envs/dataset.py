@@ -21,6 +21,10 @@ Layout of a dataset directory::
         time.npy          (T,)   float32 [s]
         video.npy         (T, H, W, 3) uint8  optional (``video=True``): a low-resolution
                                  rendering of the camera view, for the clip-level video baseline
+        addressed.npy     (V, 2) float16 optional (``self_memory=True``, env v1): the robot's
+                                 [match score, recency] of each token (aligned with features)
+        robot.npy         (T, 2) float16 optional (the same): [busy, recency of the last action
+                                 start] at each step
         meta.json                seed, steps, tokens, job key, sha256 of every file
 
 The job key is the sha256 of a canonical JSON of what decides the shards' content (see
@@ -64,8 +68,14 @@ JOB_FILE = "job.json"
 """The job record in a dataset directory, written before the first shard."""
 
 JOB_FIELDS = ("schema_version", "lobby_sim_version", "config", "policy", "action_library",
-              "first_seed", "history", "video")
+              "first_seed", "history", "video", "self_memory")
 """What a job key covers, in the order a resume names the first difference."""
+
+MEMORY_FILES = ("addressed", "robot")
+"""Optional shard files of a ``self_memory`` dataset (both or neither)."""
+
+OPTIONAL_FILES = ("video", *MEMORY_FILES)
+"""Shard files a dataset may lack (old datasets still load)."""
 
 NEGATIVE_MARGIN = 1.0
 """Negatives are steps at least this far from every expert trigger [s]."""
@@ -118,6 +128,9 @@ def record_episode(env, seed: int, policy: str | Callable = "expert", video: boo
     intent_index = {name: i for i, name in enumerate(INTENTIONS)}
     trunc = False
     frames_rgb = []
+    memory = "addressed" in obs  # an env with self_memory (v1)
+    if memory:
+        cols["addressed"], cols["robot"] = [], []
     if video:
         from lobby_sim.viz.camera_image import render_camera_image
 
@@ -138,6 +151,9 @@ def record_episode(env, seed: int, policy: str | Callable = "expert", video: boo
         cols["intentions"].append(np.array(
             [intent_index.get(info["intentions"][k], -1) for k in valid], np.int8))
         offsets.append(offsets[-1] + len(valid))
+        if memory:  # the latest frame of the observation is the current one
+            cols["addressed"].append(obs["addressed"][-1][valid].astype(np.float16))
+            cols["robot"].append(obs["robot"][-1].astype(np.float16))
         expert = info["expert_action"]
         if callable(policy):
             act = np.asarray(policy(obs, info), np.int64)
@@ -172,6 +188,9 @@ def record_episode(env, seed: int, policy: str | Callable = "expert", video: boo
         out[k] = np.concatenate(cols[k])
     if video:
         out["video"] = np.stack(frames_rgb)
+    if memory:
+        out["addressed"] = np.concatenate(cols["addressed"]).reshape(-1, 2)
+        out["robot"] = np.stack(cols["robot"])
     return out
 
 
@@ -185,7 +204,7 @@ def write_shard(root: Path, seed: int, arrays: dict[str, np.ndarray], job: str |
     shards.mkdir(parents=True, exist_ok=True)
     with atomic_dir(shards / shard_name(seed)) as tmp:
         sums = {}
-        for k in SHARD_FILES + (("video",) if "video" in arrays else ()):
+        for k in SHARD_FILES + tuple(k for k in OPTIONAL_FILES if k in arrays):
             save_npy(tmp / f"{k}.npy", arrays[k])
             sums[k] = _sha256(tmp / f"{k}.npy")
         meta = {"seed": int(seed), "steps": int(arrays["expert"].shape[0]),
@@ -210,8 +229,14 @@ def _generate_one(args: tuple) -> tuple[int, dict[str, np.ndarray]]:
 
     import envs  # noqa: F401  (registers the ids in a worker process)
 
-    env = gym.make("LobbyGreeting-v0", **env_kwargs).unwrapped
+    kwargs = dict(env_kwargs)
+    env = gym.make(env_id(kwargs.pop("self_memory", False)), **kwargs).unwrapped
     return seed, record_episode(env, seed, policy, video)
+
+
+def env_id(self_memory: bool) -> str:
+    """The env id a dataset is generated with: v1 with the robot's self-memory, else v0."""
+    return "LobbyGreeting-v1" if self_memory else "LobbyGreeting-v0"
 
 
 # ------------------------------------------------------------------------------------------
@@ -223,32 +248,46 @@ def _canonical(data: Any) -> Any:
     return json.loads(json.dumps(data, allow_nan=False))
 
 
-def job_record(cfg, library, policy: str, first_seed: int, history: int, video: bool
-               ) -> dict[str, Any]:
+def job_record(cfg, library, policy: str, first_seed: int, history: int, video: bool,
+               self_memory: bool = False) -> dict[str, Any]:
     """Everything that decides what the shards of a job hold (:data:`JOB_FIELDS`).
 
     The scenario enters as its resolved config (the preset or YAML with the overrides applied),
     so two spellings of one scenario are one job and one name with other content is not. The
     episode count is not part of it: a resume may extend a job with more episodes.
+
+    Without ``self_memory`` the record leaves the config's ``self_memory`` section and the
+    ``self_memory`` field out (the memory then shapes nothing), so a job keeps the key it had
+    before the robot had a memory, and its datasets still resume.
     """
     from lobby_sim import __version__
 
-    return _canonical({
+    config = to_dict(cfg)
+    if not self_memory:
+        config.pop("self_memory", None)
+    record = {
         "schema_version": SCHEMA_VERSION,
         "lobby_sim_version": __version__,
-        "config": to_dict(cfg),
+        "config": config,
         "policy": policy,
         "action_library": {"version": library.version, "size": len(library),
                            "sha256": library.sha256},
         "first_seed": int(first_seed),
         "history": int(history),
         "video": bool(video),
-    })
+    }
+    if self_memory:
+        record["self_memory"] = True
+    return _canonical(record)
 
 
 def job_key(record: dict[str, Any]) -> str:
-    """sha256 of the canonical JSON (sorted keys, no spaces) of a job record's fields."""
-    text = json.dumps({k: record.get(k) for k in JOB_FIELDS}, sort_keys=True,
+    """sha256 of the canonical JSON (sorted keys, no spaces) of a job record's fields.
+
+    ``self_memory`` counts only when true, so jobs without it keep their earlier keys.
+    """
+    fields = {k: record.get(k) for k in JOB_FIELDS if k != "self_memory" or record.get(k)}
+    text = json.dumps(fields, sort_keys=True,
                       separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
@@ -318,11 +357,13 @@ def _read_job(root: Path) -> dict[str, Any] | None:
 def _check_same_job(root: Path, old: dict[str, Any], new: dict[str, Any], episodes: int
                     ) -> None:
     """Refuse to resume ``old`` as ``new`` (one line naming the first difference)."""
-    hint = ("resume with the same scenario, overrides, seed, policy, history and video, "
-            "or choose another output directory")
+    hint = ("resume with the same scenario, overrides, seed, policy, history, video and "
+            "self_memory, or choose another output directory")
     if old["key"] != new["key"]:
-        diff = _first_difference({k: old.get(k, _ABSENT) for k in JOB_FIELDS},
-                                 {k: new[k] for k in JOB_FIELDS}, "")
+        # A record without self_memory is a job without it (made before, or without it).
+        diff = _first_difference(
+            {k: old.get(k, False if k == "self_memory" else _ABSENT) for k in JOB_FIELDS},
+            {k: new.get(k, False) if k == "self_memory" else new[k] for k in JOB_FIELDS}, "")
         if diff is None:
             raise DatasetError(f"{root}: cannot resume: its job key {old['key'][:12]} differs "
                                f"from this job's {new['key'][:12]} ({hint})")
@@ -351,7 +392,8 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
              policy: str = "expert", workers: int = 1, resume: bool = False,
              history: int = 10, overrides: dict[str, Any] | None = None,
              progress: bool = True, command: str = "", video: bool = False,
-             ray: str | None = None, executor=None) -> dict[str, Any]:
+             ray: str | None = None, executor=None, self_memory: bool = False
+             ) -> dict[str, Any]:
     """Generate a dataset of ``episodes`` episodes with seeds ``seed .. seed+episodes-1``.
 
     Shards are independent and keyed by seed, so the work splits across processes (and
@@ -366,6 +408,11 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
     a Ray address (``"local"`` starts a local cluster, ``"auto"`` joins this machine's,
     ``HOST:PORT``) and overrides ``workers``; ``executor`` (an :mod:`envs.executors` executor,
     left open) overrides both.
+
+    ``self_memory`` records with ``LobbyGreeting-v1`` (:func:`env_id`) and stores the robot's
+    own interaction state per token and per step (``addressed``, ``robot``); the policy that
+    acts is the robot, so with the expert the memory holds the expert's own acts. It is part
+    of the job: a resume into a dataset of the other kind is refused.
 
     Raises:
         DatasetError: the directory is not empty (without ``resume``), or holds another job
@@ -390,13 +437,16 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
         from envs.executors import make_executor
 
         executor = make_executor(workers, ray)
+    if not isinstance(self_memory, bool):
+        raise ValueError(f"self_memory: expected True or False, got {self_memory!r}")
     env_kwargs = {"scenario": scenario, "history": history, "overrides": dict(overrides or {})}
-    env = gym.make("LobbyGreeting-v0", **env_kwargs).unwrapped
+    env = gym.make(env_id(self_memory), **env_kwargs).unwrapped
     # Every shard is made from the config resolved once here (the one the job key covers),
     # even if the scenario file changes while workers run.
-    env_kwargs = {"scenario": env.cfg, "history": history, "overrides": {}}
+    env_kwargs = {"scenario": env.cfg, "history": history, "overrides": {},
+                  "self_memory": self_memory}
     policy_name = policy if isinstance(policy, str) else getattr(policy, "name", "callable")
-    job = job_record(env.cfg, env.library, policy_name, seed, history, video)
+    job = job_record(env.cfg, env.library, policy_name, seed, history, video, self_memory)
     key = job["key"] = job_key(job)
     job["episodes"] = episodes
     if resume:
@@ -464,6 +514,8 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
         "history": history,
         "policy": policy_name,
         "video": video,
+        "self_memory": self_memory,
+        "env_id": env_id(self_memory),
         "seeds": seeds,
         "max_tokens": env.cfg.sensor.max_tokens,
         "feature_dim": env.cfg.sensor.feature_dim,
@@ -518,12 +570,16 @@ def _check_shard(path: Path, deep: bool) -> dict[str, Any]:
     _meta_field(meta_path, meta, "seed", int)
     sums = _meta_field(meta_path, meta, "sha256", dict)
     for k in sums:
-        if k not in SHARD_FILES and k != "video":
+        if k not in SHARD_FILES and k not in OPTIONAL_FILES:
             raise DatasetError(f"{meta_path}: unknown shard file {k!r}")
     for k in SHARD_FILES:
         if k not in sums:
             raise DatasetError(f"{meta_path}: corrupt shard metadata (no checksum of {k}.npy)")
-    for k in SHARD_FILES + (("video",) if "video" in sums else ()):
+    if sum(k in sums for k in MEMORY_FILES) == 1:
+        have, lack = sorted(MEMORY_FILES, key=lambda k: k not in sums)
+        raise DatasetError(f"{meta_path}: corrupt shard metadata (a checksum of {have}.npy "
+                           f"but none of {lack}.npy: self-memory files come in pairs)")
+    for k in SHARD_FILES + tuple(k for k in OPTIONAL_FILES if k in sums):
         f = path / f"{k}.npy"
         if not f.is_file():
             raise DatasetError(f"{f}: missing shard file")
@@ -535,7 +591,7 @@ def _check_shard(path: Path, deep: bool) -> dict[str, Any]:
             raise DatasetError(f"{f}: truncated or corrupt shard file ({exc})") from None
         if k == "frame_offsets":
             rows, what = steps + 1, "steps + 1"
-        elif k in _TOKEN_FILES:
+        elif k in _TOKEN_FILES or k == "addressed":
             rows, what = tokens, "tokens"
         else:
             rows, what = steps, "steps"
@@ -556,7 +612,7 @@ class Shard:
     def __init__(self, path: Path, deep: bool = True):
         self.path = path
         self.meta = _check_shard(path, deep)
-        names = SHARD_FILES + (("video",) if "video" in self.meta["sha256"] else ())
+        names = SHARD_FILES + tuple(k for k in OPTIONAL_FILES if k in self.meta["sha256"])
         self.arrays = {k: np.load(path / f"{k}.npy", mmap_mode="r") for k in names}
         self.seed = int(self.meta["seed"])
         self.steps = int(self.meta["steps"])
@@ -571,6 +627,10 @@ class EpisodeDataset:
     Args:
         root: the dataset directory.
         verify: check every shard's checksums on load (detects corrupt shards).
+
+    Attributes:
+        self_memory: whether the shards hold the robot's self-memory arrays (``addressed``,
+            ``robot``: generated with ``self_memory=True``); false for older datasets.
 
     Raises:
         DatasetError: naming the file that is missing, truncated or corrupt.
@@ -600,8 +660,17 @@ class EpisodeDataset:
         key = job.get("key") if isinstance(job, dict) else None
         self.max_tokens = int(self.manifest["max_tokens"])
         self.feature_dim = int(self.manifest["feature_dim"])
+        self.self_memory = self.manifest.get("self_memory", False)
+        if not isinstance(self.self_memory, bool):
+            raise DatasetError(f"{mpath}: corrupt manifest (expected 'self_memory': true or "
+                               f"false, got {self.self_memory!r})")
         self.shards = [Shard(self.root / "shards" / name, deep=verify) for name in records]
         for name, sh in zip(records, self.shards):
+            has = "addressed" in sh.arrays
+            if has != self.self_memory:
+                raise DatasetError(
+                    f"{sh.path / 'meta.json'}: shard {'with' if has else 'without'} self-memory"
+                    f" arrays, but the manifest's self_memory is {str(self.self_memory).lower()}")
             if sh.meta["sha256"] != records[name]["sha256"]:
                 raise DatasetError(f"{sh.path}: shard differs from the manifest's record")
             if sh.meta.get("job") != key:
@@ -625,7 +694,10 @@ class EpisodeDataset:
         return [s.seed for s in self.shards]
 
     def frame(self, shard: int, step: int) -> dict[str, np.ndarray]:
-        """The dense frame (M slots) of one step: features float32, boxes, classes, mask."""
+        """The dense frame (M slots) of one step: features float32, boxes, classes, mask.
+
+        A :attr:`self_memory` dataset adds ``addressed (M, 2)`` and ``robot (2,)`` float32.
+        """
         sh = self.shards[shard]
         m, d = self.max_tokens, self.feature_dim
         lo, hi = int(sh["frame_offsets"][step]), int(sh["frame_offsets"][step + 1])
@@ -636,10 +708,18 @@ class EpisodeDataset:
         out["boxes"][slots] = sh["boxes"][lo:hi]
         out["classes"][slots] = sh["classes"][lo:hi]
         out["mask"][slots] = 1
+        if self.self_memory:
+            out["addressed"] = np.zeros((m, 2), np.float32)
+            out["addressed"][slots] = sh["addressed"][lo:hi]
+            out["robot"] = np.asarray(sh["robot"][step], np.float32)
         return out
 
     def window(self, shard: int, step: int, history: int) -> dict[str, np.ndarray]:
-        """The N-frame observation ending at ``step`` (oldest first, padding before start)."""
+        """The N-frame observation ending at ``step`` (oldest first, padding before start).
+
+        The env's keys and dtypes; a :attr:`self_memory` dataset adds ``addressed (N, M, 2)``
+        and ``robot (N, 2)`` float32 (zeros before the start, as in the env).
+        """
         sh = self.shards[shard]
         m, d = self.max_tokens, self.feature_dim
         off = sh["frame_offsets"]
@@ -657,6 +737,11 @@ class EpisodeDataset:
         out["boxes"][frame_idx, slots] = sh["boxes"][lo:hi]
         out["classes"][frame_idx, slots] = sh["classes"][lo:hi]
         out["mask"][frame_idx, slots] = 1
+        if self.self_memory:
+            out["addressed"] = np.zeros((history, m, 2), np.float32)
+            out["addressed"][frame_idx, slots] = sh["addressed"][lo:hi]
+            out["robot"] = np.zeros((history, 2), np.float32)
+            out["robot"][history - (step - first + 1):] = sh["robot"][first:step + 1]
         return out
 
     @property

@@ -5,7 +5,9 @@ Each shard (one episode) becomes one Minari episode:
 * ``observations``: the env's observation at every step, rebuilt from the sparse frames (the
   same windows :meth:`envs.dataset.EpisodeDataset.window` gives): ``features (N, M, D)
   float32``, ``boxes (N, M, 4) float32``, ``classes (N, M) int64``, ``mask (N, M) int8``, one
-  per frame of the episode (T frames: T - 1 transitions and the final observation);
+  per frame of the episode (T frames: T - 1 transitions and the final observation); a
+  self-memory dataset (env v1) adds ``addressed (N, M, 2) float32`` and ``robot (N, 2)
+  float32``, and its env spec makes the v1 env (``self_memory=True``);
 * ``actions``: what the generating policy did (``acted``), ``MultiDiscrete([K + 1] + [2] * M)``;
 * ``rewards``, ``terminations`` (never: the lobby does not terminate) and ``truncations`` (the
   last transition, when the episode's time ran out);
@@ -41,6 +43,9 @@ from lobby_sim.config import INTENTIONS
 ENV_ID = "LobbyGreeting-v0"
 """The id the exported env spec carries (its entry point is :func:`env_from_config`)."""
 
+ENV_ID_SELF_MEMORY = "LobbyGreeting-v1"
+"""The id of the exported env spec of a self-memory dataset."""
+
 ENTRY_POINT = "envs.minari_export:env_from_config"
 
 
@@ -75,12 +80,15 @@ def env_from_config(config: dict[str, Any], history: int = 10, **kwargs):
                             **kwargs)
 
 
-def env_spec(config: dict[str, Any], history: int):
+def env_spec(config: dict[str, Any], history: int, self_memory: bool = False):
     """The Gymnasium ``EnvSpec`` of the env a dataset came from (JSON-serialisable)."""
     from gymnasium.envs.registration import EnvSpec
 
-    return EnvSpec(id=ENV_ID, entry_point=ENTRY_POINT,
-                   kwargs={"config": config, "history": int(history)})
+    kwargs: dict[str, Any] = {"config": config, "history": int(history)}
+    if self_memory:
+        kwargs["self_memory"] = True
+    return EnvSpec(id=ENV_ID_SELF_MEMORY if self_memory else ENV_ID, entry_point=ENTRY_POINT,
+                   kwargs=kwargs)
 
 
 def episode_arrays(ds: EpisodeDataset, shard: int, history: int) -> dict[str, Any]:
@@ -118,6 +126,11 @@ def episode_arrays(ds: EpisodeDataset, shard: int, history: int) -> dict[str, An
                     "boxes": windows(dense("boxes", (4,), np.float32)),
                     "classes": windows(dense("classes", (), np.int64)),
                     "mask": windows(mask)}
+    if ds.self_memory:
+        observations["addressed"] = windows(dense("addressed", (2,), np.float32))
+        robot = np.zeros((pad + t, 2), np.float32)
+        robot[pad:] = sh["robot"]
+        observations["robot"] = windows(robot)
 
     def per_slot(name: str, dtype, fill) -> np.ndarray:
         return dense(name, (), dtype, fill)[pad:]
@@ -206,7 +219,7 @@ def export_minari(data: str | os.PathLike[str], dataset_id: str, history: int | 
         raise DatasetError(f"{data}: made with another action library ({recorded[:12]}) than "
                            f"this lobby-sim's ({lib.sha256[:12]}): its env cannot be "
                            "recovered here")
-    spec = env_spec(man["config"], history)
+    spec = env_spec(man["config"], history, ds.self_memory)
     env = gym.make(spec)
     obs_space, act_space = env.observation_space, env.action_space
     env.close()

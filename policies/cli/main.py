@@ -234,7 +234,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     m = generate(args.out, args.scenario, args.episodes, args.seed, policy=args.policy,
                  workers=args.workers, resume=args.resume, history=args.history,
                  overrides=_overrides(args.set), video=args.video,
-                 command=_command_line(args), ray=args.ray)
+                 command=_command_line(args), ray=args.ray, self_memory=args.self_memory)
     g = m["generation"]
     rate = g["steps_per_second"]
     print(f"{args.out}: {len(m['seeds'])} episodes, {m['rows']['steps']} steps, "
@@ -482,6 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--history", type=int, default=10, help="frames per observation N")
     p.add_argument("--video", action="store_true",
                    help="also store low-resolution camera renderings (video baseline)")
+    p.add_argument("--self-memory", action="store_true",
+                   help="record with LobbyGreeting-v1: also store the robot's own interaction"
+                        " state (addressed, robot)")
     _ray_arg(p, "one task per episode")
 
     p = _command(sub, "train-bc", cmd_train_bc, "behaviour-clone TFVT on datasets")

@@ -47,6 +47,8 @@ _DTYPES = {
     "trigger": np.float32,
     "action": np.int64,
     "targets": np.float32,
+    "addressed": np.float32,  # self-memory datasets (env v1): stored as float16
+    "robot": np.float32,
 }
 
 
@@ -133,7 +135,8 @@ def collate(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
     Returns:
         dict of batched tensors (features float32, mask bool, classes / action int64, trigger /
-        targets float32); extra numeric keys are stacked as they are, others kept as lists.
+        targets float32, and the self-memory keys ``addressed`` / ``robot`` float32 when
+        present); extra numeric keys are stacked as they are, others kept as lists.
     """
     if not samples:
         raise ValueError("empty batch")
