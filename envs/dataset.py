@@ -67,9 +67,10 @@ _TOKEN_FILES = ("features", "boxes", "classes", "slots", "person_ids", "owner_id
 JOB_FILE = "job.json"
 """The job record in a dataset directory, written before the first shard."""
 
-JOB_FIELDS = ("schema_version", "lobby_sim_version", "config", "policy", "action_library",
-              "first_seed", "history", "video", "self_memory")
-"""What a job key covers, in the order a resume names the first difference."""
+JOB_FIELDS = ("schema_version", "lobby_sim_version", "self_memory", "config", "policy",
+              "action_library", "first_seed", "history", "video")
+"""What a job key covers, in the order a resume names the first difference (``self_memory``
+before ``config``, whose ``self_memory`` section only a self-memory job records)."""
 
 MEMORY_FILES = ("addressed", "robot")
 """Optional shard files of a ``self_memory`` dataset (both or neither)."""

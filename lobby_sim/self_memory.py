@@ -18,19 +18,28 @@ Outputs per frame:
 * for the robot ``(2,)``: ``[busy, exp(-(now - t_start) / tau)]``: 1 while an action is being
   executed, and the recency of the last action start (0 if it never started one).
 
-Calibration (the default threshold 0.8), measured with ``docs/``-free script runs of the
-scripted expert (40 episodes of 60 s per lobby, seeds 0-39), on person tokens of real people:
-true-match rate = share of the tokens of people addressed in the last ``forget_after`` seconds
-that carry a positive recency; false-match rate = share of the tokens of people never addressed
-that do. Same-person cosine similarities of features 1-10 s apart (median) against
-different-person ones (median, 99th percentile):
+Calibration of the defaults (``SelfMemoryConfig``: threshold 0.6, ema 0.3, tau 10 s, forget
+after 30 s), at the presets' D = 512 with the scripted expert acting, 60 s episodes. Pairwise
+cosine similarity of person tokens' raw features, the same person 1, 5 and 10 s apart against two
+different people (16 episodes, seeds 0-15), and the memory's rates in ``LobbyGreeting-v1``
+(40 episodes, seeds 0-39), counted on the person tokens of real people: true-match rate = share
+of the tokens of people the robot addressed in the last 30 s that carry a positive recency;
+false-match rate = share of the tokens of people it has not addressed (yet) that do.
 
-=======  ===============  ====================  ===============  ================
-lobby    same (median)    different (med, p99)  true-match rate  false-match rate
-=======  ===============  ====================  ===============  ================
-a_lobby  CAL_A_SAME       CAL_A_DIFF            CAL_A_TRUE       CAL_A_FALSE
-b_lobby  CAL_B_SAME       CAL_B_DIFF            CAL_B_TRUE       CAL_B_FALSE
-=======  ===============  ====================  ===============  ================
+=======  ===============  ========================  ======================  ==================
+lobby    same (median)    different (median / p99)  true-match rate         false-match rate
+=======  ===============  ========================  ======================  ==================
+a_lobby  0.75             0.20 / 0.51               0.997 (4212 / 4223)     0.010 (71 / 7150)
+b_lobby  0.40             0.16 / 0.44               0.729 (3202 / 4393)     0.004 (35 / 9694)
+=======  ===============  ========================  ======================  ==================
+
+In the bright A-lobby the robot almost always knows whom it greeted and now and then takes
+someone it never greeted for a person it did; in the backlit B-lobby the
+features of one person vary so much that about a quarter of the tokens of greeted people go
+unrecognised, while the moving average still tracks most (raw pairs 1-10 s apart clear 0.6 only
+15% of the time there). Lower thresholds trade one error for the other (0.55: A 1.000 / 0.045,
+B 0.884 / 0.016; 0.65: A 0.996 / 0.004, B 0.421 / 0.000; 16-episode replays). Other feature
+sizes D change the similarities: recalibrate ``match_threshold`` with them.
 """
 
 from __future__ import annotations

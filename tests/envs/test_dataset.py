@@ -198,6 +198,7 @@ def test_the_job_is_recorded_before_the_first_shard(interrupted, dataset):
     ({"policy": "random"}, 'policy is "expert" there, "random" here'),
     ({"history": 4}, "history is 10 there, 4 here"),
     ({"video": True}, "video is false there, true here"),
+    ({"self_memory": True}, "self_memory is false there, true here"),
     ({"library": True}, "action_library.sha256 is "),
 ])
 def test_resume_refuses_another_job(tmp_path, interrupted, monkeypatch, change, message):
@@ -344,3 +345,83 @@ def test_resume_makes_empty_and_truncated_shards_again(tmp_path, dataset):
         assert m["generation"]["steps"] == EpisodeDataset(dataset).shards[1].steps
         for sa, sb in zip(EpisodeDataset(root).shards, EpisodeDataset(dataset).shards):
             assert sa.meta["sha256"] == sb.meta["sha256"]
+
+
+# ------------------------------------------------------------------------------------------
+# self-memory datasets (env v1): the robot's own interaction state
+
+
+@pytest.fixture(scope="module")
+def memory_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds") / "mem"
+    # Seeds 3 and 4: the expert greets within the 15 s, so the arrays are not all zeros.
+    generate(root, "a_lobby", episodes=2, seed=3, overrides=SMALL, progress=False,
+             self_memory=True)
+    return root
+
+
+def test_self_memory_round_trips_what_the_env_observed(memory_dataset):
+    ds = EpisodeDataset(memory_dataset)
+    assert ds.self_memory
+    env = gym.make("LobbyGreeting-v1", overrides=SMALL).unwrapped
+    recognised = 0
+    for shard, seed in enumerate(ds.seeds):
+        obs, info = env.reset(seed=seed)
+        step, trunc = 0, False
+        while True:
+            w = ds.window(shard, step, 10)
+            assert w["addressed"].dtype == w["robot"].dtype == np.float32
+            for k in ("addressed", "robot"):  # stored as float16
+                np.testing.assert_allclose(w[k], obs[k], rtol=1e-3, atol=1e-3,
+                                           err_msg=f"{k} at step {step}")
+            f = ds.frame(shard, step)
+            np.testing.assert_allclose(f["addressed"], obs["addressed"][-1], atol=1e-3)
+            np.testing.assert_allclose(f["robot"], obs["robot"][-1], atol=1e-3)
+            recognised += int((obs["addressed"][-1, :, 1] > 0).sum())
+            if trunc:
+                break
+            obs, _, _, trunc, info = env.step(info["expert_action"])
+            step += 1
+        assert step + 1 == ds.shards[shard].steps
+    assert recognised > 50, "the expert's own greetings are in the data"
+    sample = WindowSamples(ds, None, 10, balanced=False)[0]
+    assert sample["addressed"].shape == (10, ds.max_tokens, 2) and sample["robot"].shape == (
+        10, 2)
+
+
+def test_self_memory_is_recorded_and_old_datasets_have_none(memory_dataset, dataset):
+    m = json.loads((memory_dataset / "manifest.json").read_text())
+    assert m["self_memory"] is True and m["env_id"] == "LobbyGreeting-v1"
+    assert m["job"]["self_memory"] is True and "self_memory" in m["job"]["config"]
+    sh = EpisodeDataset(memory_dataset).shards[0]
+    assert sh["addressed"].dtype == sh["robot"].dtype == np.float16
+    assert sh["addressed"].shape == (sh["features"].shape[0], 2)
+    assert {"addressed", "robot"} <= set(sh.meta["sha256"])
+    # Without it: no arrays, no keys, and the job record is as before the memory existed.
+    old = EpisodeDataset(dataset)
+    assert not old.self_memory and "addressed" not in old.window(0, 5, 10)
+    job = json.loads((dataset / "job.json").read_text())
+    assert "self_memory" not in job and "self_memory" not in job["config"]
+
+
+def test_resume_refuses_a_dataset_of_the_other_kind(tmp_path, memory_dataset):
+    root = tmp_path / "d"
+    shutil.copytree(memory_dataset, root)
+    with pytest.raises(DatasetError, match="cannot resume a different job: self_memory is true"
+                                           " there, false here"):
+        generate(root, "a_lobby", episodes=2, seed=3, overrides=SMALL, progress=False,
+                 resume=True)
+    m = generate(root, "a_lobby", episodes=2, seed=3, overrides=SMALL, progress=False,
+                 resume=True, self_memory=True)
+    assert m["generation"]["steps"] == 0  # the same job: nothing to make
+
+
+def test_self_memory_files_come_in_pairs(tmp_path, memory_dataset):
+    bad = tmp_path / "bad"
+    shutil.copytree(memory_dataset, bad)
+    meta_path = bad / "shards" / shard_name(3) / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["sha256"]["robot"]
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match="a checksum of addressed.npy but none of robot.npy"):
+        EpisodeDataset(bad, verify=False)

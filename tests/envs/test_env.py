@@ -377,3 +377,79 @@ def test_bad_make_arguments_give_one_line_value_errors(kwargs, match):
     with pytest.raises(ValueError, match=match) as err:
         gym.make("LobbyGreeting-v0", **kwargs)
     assert "\n" not in str(err.value)
+
+
+# ------------------------------------------------------------------------------------------
+# v1: the robot's own interaction state (self_memory)
+
+V0_KEYS = ("features", "boxes", "classes", "mask")
+
+
+def test_v1_ids_add_the_robot_state_keys():
+    assert {"LobbyGreeting-v1", "LobbyGreeting-ALobby-v1", "LobbyGreeting-BLobby-v1"} <= set(
+        ENV_IDS) <= set(gym.registry)
+    assert gym.make("LobbyGreeting-BLobby-v1", overrides=SMALL).unwrapped.cfg.name == "b_lobby"
+    env = gym.make("LobbyGreeting-v1", history=4, overrides=SMALL)
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {*V0_KEYS, "addressed", "robot"}
+    assert obs["addressed"].shape == (4, 20, 2) and obs["addressed"].dtype == np.float32
+    assert obs["robot"].shape == (4, 2) and obs["robot"].dtype == np.float32
+    assert env.observation_space.contains(obs)
+    # Frames before the episode start are zeros; the robot has not acted yet.
+    assert not obs["addressed"].any() and not obs["robot"].any()
+    v0, _ = gym.make("LobbyGreeting-v0", overrides=SMALL).reset(seed=0)
+    assert set(v0) == set(V0_KEYS)
+    with pytest.raises(ValueError, match=r"^self_memory: expected True or False, got 'yes'$"):
+        gym.make("LobbyGreeting-v0", self_memory="yes")
+
+
+@pytest.mark.parametrize("policy", ["random", "expert"])
+def test_v1_equals_v0_on_the_v0_keys(policy):
+    """The memory draws no random numbers: v0's keys, rewards and infos are v0's, bit for bit."""
+    d32 = {"sensor.feature_dim": 32}
+    v0 = gym.make("LobbyGreeting-v0", overrides=d32)
+    v1 = gym.make("LobbyGreeting-v1", overrides=d32)
+    a, b = rollout(v0, 3, policy=policy), rollout(v1, 3, policy=policy)
+    for step in b:
+        step[0].pop("addressed"), step[0].pop("robot")
+    assert_same(a, b, "v0 vs v1")
+    assert any(s[-1]["executed_action"]["id"] for s in a[1:]), "something was started"
+
+
+def test_v1_seeded_rollouts_are_identical():
+    env = gym.make("LobbyGreeting-v1", overrides={"sensor.feature_dim": 32})
+    a, b = rollout(env, 3, policy="expert"), rollout(env, 3, policy="expert")
+    assert_same(a, b, "rollout")
+    assert any(s[0]["robot"][-1, 1] > 0 for s in a), "the robot acted"
+    assert any(s[0]["addressed"][-1, :, 1].any() for s in a), "and recognised its target"
+
+
+def test_whom_the_expert_greeted_is_recognised_later():
+    """Ground-truth ids only here: the memory itself re-identifies people by appearance."""
+    env = gym.make("LobbyGreeting-v1", overrides={"episode.seconds": 40.0,
+                                                  "arrivals.rate_per_minute": 10.0}).unwrapped
+    greeted_tokens = recognised = other_tokens = false_matches = 0
+    for seed in range(3):
+        obs, info = env.reset(seed=seed)
+        greeted: dict[int, float] = {}
+        trunc = False
+        while not trunc:
+            obs, _, _, trunc, info = env.step(info["expert_action"])
+            for pid in info["executed_action"]["targets"]:
+                greeted[pid] = info["executed_action"]["time"]
+            score, recency = obs["addressed"][-1].T
+            for slot, pid in enumerate(info["token_person_ids"].tolist()):
+                if pid in greeted:
+                    greeted_tokens += 1
+                    recognised += recency[slot] > 0
+                    t = info["time"] - greeted[pid]
+                    if recency[slot] > 0:  # the recency is that of the greeting
+                        assert recency[slot] == pytest.approx(
+                            np.exp(-t / env.cfg.self_memory.tau), abs=0.02)
+                        assert score[slot] >= env.cfg.self_memory.match_threshold
+                elif pid >= 0:
+                    other_tokens += 1
+                    false_matches += recency[slot] > 0
+    assert greeted_tokens >= 50, "the expert greeted somebody who stayed in view"
+    assert recognised / greeted_tokens > 0.9
+    assert false_matches / other_tokens < 0.05

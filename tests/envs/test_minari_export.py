@@ -72,3 +72,23 @@ def test_an_existing_id_is_refused_in_one_line(exported, tmp_path, monkeypatch, 
     code = main(["export", "minari", str(ds.root), "--dataset-id", "lobby/a-random-v1"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "lobby/a-random-v1" in err, err
+
+
+def test_a_self_memory_dataset_exports_its_keys_and_a_v1_env(tmp_path, monkeypatch):
+    data = tmp_path / "data"
+    generate(data, "a_lobby", episodes=1, seed=4, overrides=SMALL, progress=False,
+             self_memory=True)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    assert main(["export", "minari", str(data), "--dataset-id", "lobby/a-mem-v1"]) == 0
+    ds, md = EpisodeDataset(data), minari.load_dataset("lobby/a-mem-v1")
+    ep = next(iter(md.iterate_episodes()))
+    for step in range(ds.shards[0].steps):
+        w = ds.window(0, step, 10)
+        for k in ("addressed", "robot"):
+            np.testing.assert_array_equal(ep.observations[k][step], w[k], err_msg=k)
+    assert ep.observations["robot"][:, -1, 1].any(), "the expert acted"
+    env = md.recover_environment()
+    assert env.observation_space == md.observation_space
+    assert {"addressed", "robot"} <= set(env.observation_space.spaces)
+    obs, _ = env.reset(seed=4)
+    np.testing.assert_allclose(obs["addressed"], ep.observations["addressed"][0], atol=1e-3)

@@ -58,3 +58,16 @@ def test_dagger_round_relabels_learner_rollouts_with_the_expert(tmp_path):
     assert manifest["dagger"]["rounds"] == 1
     rollouts = json.loads((run / "dagger_0" / "manifest.json").read_text())
     assert rollouts["policy"] == "dagger_round_0" and rollouts["rows"]["steps"] > 0
+
+
+def test_generate_self_memory_writes_a_v1_dataset_that_trains(tmp_path):
+    data, run = tmp_path / "d", tmp_path / "run"
+    small = ["--set", "sensor.feature_dim=16", "--set", "episode.seconds=20"]
+    assert main(["generate", "--episodes", "2", "--seed", "3", "--self-memory", "--out",
+                 str(data), *small]) == 0
+    manifest = json.loads((data / "manifest.json").read_text())
+    assert manifest["self_memory"] is True and manifest["env_id"] == "LobbyGreeting-v1"
+    assert "--self-memory" in manifest["command"]
+    # The extra keys ride along in the batches; training on the v0 keys is unaffected.
+    assert main(["train-bc", "--data", str(data), "--out", str(run), "--epochs", "1",
+                 "--batch-size", "8"]) == 0
