@@ -173,8 +173,9 @@ def test_truncates_at_episode_length():
     assert steps == 40  # 10 s at 4 Hz
 
 
-def test_pickle_round_trip_continues_identically():
-    env = gym.make("LobbyGreeting-v0", overrides={"sensor.feature_dim": 32}).unwrapped
+@pytest.mark.parametrize("env_id", ["LobbyGreeting-v0", "LobbyGreeting-v1"])
+def test_pickle_round_trip_continues_identically(env_id):
+    env = gym.make(env_id, overrides={"sensor.feature_dim": 32}).unwrapped
     env.reset(seed=5)
     for _ in range(8):
         env.step(env.expert_action)
