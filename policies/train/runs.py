@@ -62,6 +62,37 @@ def build_model(preset: str, feature_dim: int, history: int, ablate: Sequence[st
                 len(EXPRESSIONS), len(MOTIONS))
 
 
+def nested_split(ds: EpisodeDataset, episodes: int, val_fraction: float
+                 ) -> tuple[list[int], list[int]]:
+    """Shard indices (train, validation) of the first ``episodes`` episodes of ``ds`` by seed.
+
+    The split depends on an episode's rank k (0-based, in seed order) alone: it validates iff
+    ``floor(f k) > floor(f (k - 1))`` with f = ``val_fraction`` (k = 0 always does), i.e. every
+    1/f-th episode from the first (episodes 0, 5, 10, ... at f = 0.2), ``floor(f (n - 1)) + 1``
+    of the first n (as many as :func:`envs.dataset.split_by_seed` takes, give or take one).
+    So a prefix's training and validation sets are subsets of a longer prefix's. Episode seeds
+    are independent draws, so taking every k-th is as good a split as a random one.
+
+    Raises:
+        DatasetError: ``ds`` holds fewer than ``episodes`` episodes.
+        ValueError: ``val_fraction`` is not in (0, 1).
+    """
+    from fractions import Fraction
+    from math import floor
+
+    if not 0 < val_fraction < 1:
+        raise ValueError(f"val_fraction: expected a number in (0, 1), got {val_fraction}")
+    if len(ds.shards) < episodes:
+        raise DatasetError(f"{ds.root}: holds {len(ds.shards)} episodes, max_episodes asks for "
+                           f"the first {episodes} (generate more, or ask for fewer)")
+    f = Fraction(val_fraction).limit_denominator(10_000)
+    first = sorted(range(len(ds.shards)), key=lambda i: ds.seeds[i])[:episodes]
+    train, val = [], []
+    for k, i in enumerate(first):
+        (val if k == 0 or floor(f * k) > floor(f * (k - 1)) else train).append(i)
+    return sorted(train), sorted(val)
+
+
 def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str],
               preset: str = "cpu", ablate: Sequence[str] = (), history: int = 10,
               epochs: int = 20, batch_size: int = 64, lr: float = 3e-4, seed: int = 0,
@@ -70,7 +101,7 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
               weight_decay: float = 0.0, dropout: float | None = None,
               visual_dropout: float | None = None, visual_scale: float | None = None,
               action_targets: str = "expert", overwrite: bool = False,
-              in_progress: bool = False) -> dict[str, Any]:
+              in_progress: bool = False, max_episodes: int | None = None) -> dict[str, Any]:
     """Behaviour-clone TFVT on the union of ``data`` directories; return the manifest.
 
     ``out`` must be missing or empty unless ``resume`` (continue from ``out/last.pt``) or
@@ -83,7 +114,19 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
     imbalance, so the kept checkpoint is the one that best ranks rare positives. ``dropout``,
     ``visual_dropout`` and ``visual_scale`` override the preset's (None keeps it);
     ``action_targets`` is :attr:`policies.train.bc.BCConfig.action_targets`.
+
+    ``max_episodes``: use only the first ``max_episodes`` episodes (by seed) of each dataset,
+    split by :func:`nested_split` (not :func:`envs.dataset.split_by_seed`), so that runs with
+    growing ``max_episodes`` on the same datasets train on growing sets (the 40-episode run's
+    training episodes are among the 80-episode run's, its validation episodes among the
+    80-episode run's too); recorded in the manifest. A dataset with fewer episodes is a
+    :class:`DatasetError`. None: every episode, split by :func:`split_by_seed`.
     """
+    if max_episodes is not None and (isinstance(max_episodes, bool)
+                                     or not isinstance(max_episodes, (int, np.integer))
+                                     or max_episodes < 2):
+        raise ValueError(f"max_episodes: expected an integer >= 2 (episodes to train and "
+                         f"validate on), got {max_episodes!r}")
     if not in_progress:
         check_run_folder(out, resume=resume, overwrite=overwrite)
     torch.manual_seed(seed)
@@ -108,7 +151,10 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
     out = Path(out)
     train_sets, val_sets, splits = [], [], []
     for ds in datasets:
-        tr, va = split_by_seed(ds, val_fraction, seed)
+        if max_episodes is None:
+            tr, va = split_by_seed(ds, val_fraction, seed)
+        else:
+            tr, va = nested_split(ds, int(max_episodes), val_fraction)
         splits.append({"data": data_record(ds, out), "train_seeds": [ds.seeds[i] for i in tr],
                        "val_seeds": [ds.seeds[i] for i in va]})
         train_sets.append(WindowSamples(ds, tr, history, balanced=True, seed=seed,
@@ -143,6 +189,8 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
         "lobby_sim_version": __version__, "torch_version": torch.__version__,
         "train_samples_per_epoch": len(train_ds), "val_samples": len(val_ds),
         "negatives_per_positive": negatives_per_positive,
+        "max_episodes": None if max_episodes is None else int(max_episodes),
+        "split": "split_by_seed" if max_episodes is None else "nested",
         "best_epoch": result["best_epoch"], "best_val_trigger_ap": result["best_value"],
         "wall_seconds": wall,
         "samples_per_second": len(train_ds) * epochs / wall if wall > 0 and epochs else None,
