@@ -41,6 +41,7 @@ INPUT_ERRORS = (
     ("envs.executors", "RayUnavailable"),
     ("envs.minari_export", "ExportError"),
     ("policies.train.run_manifest", "RunError"),
+    ("policies.experiments.learning_curve", "LearningCurveError"),
 )
 """(module, class) of the project's input errors besides :class:`CliError`.
 
@@ -83,7 +84,7 @@ def _interrupted(args: argparse.Namespace) -> str:
     if args.command == "finetune":
         return (f"interrupted; {out} keeps its latest checkpoint and is marked INCOMPLETE: "
                 "run the same command with --resume to finish it")
-    if args.command in ("table1", "demo"):
+    if args.command in ("table1", "demo", "learning-curve"):
         return "interrupted; running the same command again reuses the finished steps"
     return "interrupted"
 
@@ -385,6 +386,49 @@ def cmd_table1(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_learning_curve(args: argparse.Namespace) -> int:
+    """Behaviour cloning against the number of training episodes.
+
+    Generates one training dataset per lobby (max(--sizes) episodes) and one test dataset
+    per lobby (held-out seeds), trains one TFVT per size on the first n episodes of every
+    lobby together (nested: a smaller run's episodes are among a larger run's), scores each
+    on each lobby's test set (trigger F1, AP) and in the simulated user study (success and
+    annoyance rates, 95% intervals), and writes OUT/results.json, learning_curve.md,
+    learning_curve.png and manifest.json. Running it again reuses the finished datasets,
+    runs and scores (add sizes up to the largest; other settings need a new --out).
+
+    How long (an estimate from the sample counts, not a timed run; 2 free CPU cores, D 512,
+    the defaults): generating 2 x (640 + 30) episodes of ~241 steps, ~320k steps at ~340
+    steps/s with 2 workers, ~16 min; training ~21 samples per epoch per episode per lobby
+    (~2.6 expert triggers per episode, 80% of the episodes trained on, 4 negatives each)
+    over 40 + ... + 640 = 1240 episodes per lobby, ~26k samples per epoch at ~225 samples/s
+    with validation, 20 epochs, ~40 min; test and validation scoring and 200 user-study
+    episodes ~10 min. About 1 to 1.5 hours in all; --feature-dim 16 --sizes 4 8 --epochs 1
+    --test-episodes 2 --online-episodes 1 takes about a minute.
+    """
+    from policies.experiments.learning_curve import (
+        LearningCurveError,
+        check_sizes,
+        run_learning_curve,
+    )
+
+    try:
+        sizes = check_sizes(args.sizes)
+    except LearningCurveError as exc:
+        raise CliError(str(exc)) from None
+    overrides = {} if args.feature_dim is None else {"sensor.feature_dim": args.feature_dim}
+    r = run_learning_curve(args.out, sizes=sizes, scenarios=args.scenarios,
+                           test_episodes=args.test_episodes,
+                           online_episodes=args.online_episodes, epochs=args.epochs,
+                           preset=args.preset, seed=args.seed, overrides=overrides,
+                           progress=not args.no_progress, workers=args.workers,
+                           command=_command_line(args))
+    print(r["text"])
+    print(f"written: {args.out}/results.json, learning_curve.md, learning_curve.png, "
+          "manifest.json")
+    return 0
+
+
 def cmd_visualize(args: argparse.Namespace) -> int:
     """Record a policy acting in the lobby to a rerun file."""
     from policies.experiments.visualize import visualize
@@ -567,6 +611,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the training runs")
     p.add_argument("--no-video", action="store_true", help="skip the video baseline")
     _ray_arg(p, "generate the datasets")
+
+    p = _command(sub, "learning-curve", cmd_learning_curve,
+                 "BC scores against training episodes per lobby (F1, AP, online success)")
+    p.add_argument("--out", required=True, help="output directory (a rerun resumes it)")
+    p.add_argument("--sizes", type=int, nargs="+", default=[40, 80, 160, 320, 640],
+                   metavar="N", help="training episodes per lobby, one run each (increasing, "
+                                     ">= 2)")
+    p.add_argument("--scenarios", nargs="+", default=["a_lobby", "b_lobby"],
+                   metavar="SCENARIO", help="the lobbies (every model trains on all)")
+    p.add_argument("--test-episodes", type=int, default=30, help="test episodes per lobby")
+    p.add_argument("--online-episodes", type=int, default=20,
+                   help="user-study episodes per lobby and size (0: none)")
+    p.add_argument("--epochs", type=int, default=20, help="BC epochs of each run")
+    p.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="model sizes")
+    p.add_argument("--seed", type=int, default=0, help="seed of the training runs")
+    p.add_argument("--feature-dim", type=int, default=None, metavar="D",
+                   help="override sensor.feature_dim (e.g. 16 for a quick run; default: the "
+                        "scenario's, 512)")
+    p.add_argument("--workers", type=int, default=2, help="processes generating the data")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
     p = _command(sub, "visualize", cmd_visualize, "record a policy in the lobby to rerun (.rrd)")
     _scenario_arg(p)
