@@ -266,6 +266,8 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
         raise CliError(f"--batch-size: expected at least 1, got {args.batch_size}")
     if args.dagger < 0:
         raise CliError(f"--dagger: expected a number of rounds >= 0, got {args.dagger}")
+    if args.processes is not None and args.processes < 1:
+        raise CliError(f"--processes: expected at least 1, got {args.processes}")
     if args.dagger and args.resume:
         raise CliError("--resume: not supported with --dagger (use --overwrite to redo a run)")
     if args.dagger and args.dagger_episodes < 1:
@@ -274,7 +276,7 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
                   batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device,
                   negatives_per_positive=args.negatives_per_positive, dropout=args.dropout,
                   weight_decay=args.weight_decay, action_targets=args.action_targets,
-                  command=_command_line(args))
+                  processes=args.processes, command=_command_line(args))
     if args.device == "cuda":
         import torch
 
@@ -537,8 +539,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                 "--resume or --overwrite)")
     p.add_argument("--preset", choices=("cpu", "paper"), default="cpu",
                    help="model sizes: cpu (d 128) or the paper's (d 512)")
-    p.add_argument("--ablate", nargs="*", default=[], choices=("visual", "position", "class"),
-                   help="token parts to leave out")
+    p.add_argument("--ablate", nargs="*", default=[],
+                   choices=("visual", "position", "class", "self_memory"),
+                   help="token parts to leave out (self_memory: of a --self-memory dataset)")
     p.add_argument("--history", type=int, default=10, help="frames per window (1 = single frame)")
     p.add_argument("--epochs", type=int, default=20, help="passes over the training set")
     p.add_argument("--batch-size", type=int, default=64, help="samples per optimisation step")
@@ -552,6 +555,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-targets", choices=("expert", "label"), default="expert",
                    help="action loss against the expert's choice among equivalent actions "
                         "(same category and salutation), or against the one-hot label")
+    p.add_argument("--processes", type=int, default=None,
+                   help="data-parallel training processes, one thread each (default: 2 where "
+                        "2 cores are usable and the run has >= 20000 samples, else 1)")
     _run_folder_args(p, "continue the run in --out from its last.pt")
     p.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
                    help="DAgger rounds: roll out, relabel with the expert, aggregate, retrain")

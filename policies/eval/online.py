@@ -38,11 +38,15 @@ from policies.eval.agents import BUILTIN, load_run_model, make_policy
 
 
 def _episode_env(policy_name: str, scenario: str, overrides: dict | None):
-    """The unwrapped env a policy is studied in (a run's model sets the feature size)."""
+    """The unwrapped env a policy is studied in (a run's model sets the feature size).
+
+    Always ``LobbyGreeting-v1``: its v0 keys, rewards and infos equal v0's on the same seed and
+    actions, and a model that reads the robot's self-memory finds it there.
+    """
     overrides = dict(overrides or {})
     if policy_name not in BUILTIN:  # the sensor must give the model its feature size
         overrides["sensor.feature_dim"] = load_run_model(policy_name).config.feature_dim
-    return gym.make("LobbyGreeting-v0", scenario=scenario, overrides=overrides).unwrapped
+    return gym.make("LobbyGreeting-v1", scenario=scenario, overrides=overrides).unwrapped
 
 
 def run_episode(env, policy, reset_hook, seed: int) -> dict[str, Any]:

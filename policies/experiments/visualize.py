@@ -40,7 +40,8 @@ def visualize(scenario: str, policy: str, seconds: float, seed: int,
         model = load_run_model(policy)
         threshold = run_threshold(policy, scenario) if threshold is None else threshold
         overrides["sensor.feature_dim"] = model.config.feature_dim
-    env = RerunRecorder(gym.make("LobbyGreeting-v0", scenario=scenario, overrides=overrides),
+    # v1: equal to v0 in everything v0 has, plus the self-memory a v1 model reads.
+    env = RerunRecorder(gym.make("LobbyGreeting-v1", scenario=scenario, overrides=overrides),
                         out, spawn=spawn)
     base = env.unwrapped
     act, reset_hook = make_policy(policy, base, seed, threshold)

@@ -39,6 +39,7 @@ __all__ = ["MODES", "argmax_action", "decide", "run_model", "sample_top_k", "to_
 MODES = ("trigger_only", "actor_only", "trigger_actor")
 
 _KEYS = ("features", "boxes", "classes", "mask")
+_MEMORY_KEYS = ("addressed", "robot")  # LobbyGreeting-v1 (self-memory), passed on when present
 
 
 def to_batch(obs: Mapping[str, Any], device: torch.device | str = "cpu"
@@ -47,7 +48,8 @@ def to_batch(obs: Mapping[str, Any], device: torch.device | str = "cpu"
 
     Args:
         obs: ``features``, ``boxes``, ``classes``, ``mask`` with shapes (B, N, M, ...) or, for one
-            sample, (N, M, ...). Other keys are ignored.
+            sample, (N, M, ...); ``addressed`` and ``robot`` (self-memory, v1) when present.
+            Other keys are ignored.
         device: target device.
 
     Returns:
@@ -61,10 +63,10 @@ def to_batch(obs: Mapping[str, Any], device: torch.device | str = "cpu"
     if not batched and np.ndim(mask) != 2:
         raise ValueError(f"mask must be (N, M) or (B, N, M), got shape {np.shape(mask)}")
     out = {}
-    for k in _KEYS:
+    for k in _KEYS + tuple(k for k in _MEMORY_KEYS if k in obs):
         v = obs[k]
         t = v if isinstance(v, Tensor) else torch.from_numpy(np.ascontiguousarray(v))
-        if k in ("features", "boxes") and t.dtype != torch.float32:
+        if k in ("features", "boxes", *_MEMORY_KEYS) and t.dtype != torch.float32:
             t = t.to(torch.float32)
         out[k] = (t if batched else t.unsqueeze(0)).to(device)
     return out, batched

@@ -65,11 +65,15 @@ __all__ = [
     "box_sin_embedding",
     "load_checkpoint",
     "NEG_LOGIT",
+    "SELF_MEMORY_DIM",
 ]
 
 #: Logit given to target slots that cannot be targets (padding). Large but finite: a sigmoid of it
 #: is exactly 0 in float32 and nothing downstream ever meets -inf or NaN.
 NEG_LOGIT = -1e4
+
+#: Values per token from the robot's self-memory: ``addressed`` (2) and its frame's ``robot`` (2).
+SELF_MEMORY_DIM = 4
 
 #: Bumped when the checkpoint layout changes.
 CHECKPOINT_VERSION = 1
@@ -114,6 +118,12 @@ class TFVTConfig:
         use_visual: include ``v`` in the token (ablation "w/o v").
         use_position: include the box embedding (ablation "w/o Pos. Emb.").
         use_class: include the class embedding (ablation "w/o Cls. Emb.").
+        use_self_memory: include the robot's own interaction state (``LobbyGreeting-v1``,
+            :mod:`lobby_sim.self_memory`): each token gets its ``addressed`` pair (re-id match
+            score, recency of the robot's address) and its frame's ``robot`` pair (busy, recency
+            of the robot's last action start), 4 values in [0, 1] appended to eq. 1's token
+            before the projection. Off (the paper's token) by default; the Table I row
+            "w/o self-memory" is this switch off on the same data.
     """
 
     feature_dim: int = 512
@@ -135,6 +145,7 @@ class TFVTConfig:
     use_visual: bool = True
     use_position: bool = True
     use_class: bool = True
+    use_self_memory: bool = False
 
     def __post_init__(self) -> None:
         if self.d_model % self.n_heads:
@@ -160,7 +171,7 @@ class TFVTConfig:
     def token_in_dim(self) -> int:
         """Width of the concatenated visual token before the projection to ``d_model``."""
         return (self.feature_dim * self.use_visual + self.box_emb_dim * self.use_position
-                + self.class_emb_dim * self.use_class)
+                + self.class_emb_dim * self.use_class + SELF_MEMORY_DIM * self.use_self_memory)
 
     def replace(self, **changes: Any) -> TFVTConfig:
         """Return a copy with some fields changed (e.g. an ablation flag)."""
@@ -521,7 +532,8 @@ class TFVT(nn.Module):
 
         Args:
             obs: dict of tensors: ``features (B, N, M, D)`` float, ``boxes (B, N, M, 4)`` float in
-                [0, 1], ``classes (B, N, M)`` int, ``mask (B, N, M)`` bool/int (1 = valid).
+                [0, 1], ``classes (B, N, M)`` int, ``mask (B, N, M)`` bool/int (1 = valid); with
+                ``use_self_memory`` also ``addressed (B, N, M, 2)`` and ``robot (B, N, 2)``.
                 Frame N-1 is the latest. Contents of padding slots are ignored (may be anything).
             trim: which padding tokens to leave out of the transformer; the outputs are the same
                 (up to float rounding), only the work differs. ``"slots"``: token slots (and whole
@@ -569,6 +581,16 @@ class TFVT(nn.Module):
             parts.append(box_sin_embedding(b, self._grid))
         if c.use_class:
             parts.append(self.class_emb(take(classes).long().masked_fill(~lay.valid, 0)))
+        if c.use_self_memory:
+            missing = [k for k in ("addressed", "robot") if k not in obs]
+            if missing:
+                raise KeyError(f"observation lacks {missing}: a model with use_self_memory "
+                               "needs LobbyGreeting-v1 observations (datasets generated with "
+                               "--self-memory)")
+            robot = obs["robot"].to(dev, torch.float32)  # (B, N, 2): per frame, per token
+            robot = robot.unsqueeze(2).expand(bsz, n_frames, n_slots, robot.shape[-1])
+            mem = torch.cat([obs["addressed"].to(dev, torch.float32), robot], dim=-1)
+            parts.append(torch.where(valid, take(mem), zero))
         x = self.token_proj(parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1))
 
         # Relative frame ids: frame n of an N-frame window gets E[n + history - N] (0-based), so

@@ -57,7 +57,8 @@ def learner_rollouts(model: TFVT, threshold: float, library: ActionLibrary,
     if out.exists():
         shutil.rmtree(out)
     generate(out, scenario, episodes, seed, policy=learner,
-             overrides={"sensor.feature_dim": feature_dim}, progress=progress, command=command)
+             overrides={"sensor.feature_dim": feature_dim}, progress=progress, command=command,
+             self_memory=model.config.use_self_memory)
     return out
 
 

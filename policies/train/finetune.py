@@ -71,32 +71,38 @@ def _worker_env(**kwargs: Any):
     import envs  # noqa: F401  (registers the ids in the worker)
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    return gym.make("LobbyGreeting-v0", render_mode="rgb_array", **kwargs)
+    return gym.make(kwargs.pop("env_id"), render_mode="rgb_array", **kwargs)
 
 
 def make_vec(scenario: str, n_envs: int, seed: int, overrides: dict[str, Any],
-             ray: str | None = None, envs_per_actor: int = 1):
+             ray: str | None = None, envs_per_actor: int = 1, self_memory: bool = False):
     """SB3 vector env of the lobby (subprocesses when ``n_envs > 1``; Ray actors with ``ray``).
 
     With ``ray`` (a Ray address, ``"local"`` to start a local cluster) the envs run in
     :class:`policies.train.ray_vec_env.RayVecEnv` actors, ``envs_per_actor`` each.
+    ``self_memory``: ``LobbyGreeting-v1`` (the robot's self-memory in the observation), for a
+    model that reads it; else v0.
     """
+    version = "v1" if self_memory else "v0"
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     cls = SubprocVecEnv if n_envs > 1 else DummyVecEnv
     kwargs = {"start_method": "fork"} if n_envs > 1 else None
-    env_id: Any = _worker_env if n_envs > 1 else "envs:LobbyGreeting-v0"
+    env_id: Any = _worker_env if n_envs > 1 else f"envs:LobbyGreeting-{version}"
+    env_kwargs: dict[str, Any] = {"scenario": scenario, "overrides": overrides}
+    if n_envs > 1:
+        env_kwargs["env_id"] = f"LobbyGreeting-{version}"
     if ray is not None:
         from policies.train.ray_vec_env import RayVecEnv
 
         # Ray actors import the envs package themselves (the id's "envs:" prefix).
         cls, kwargs = RayVecEnv, {"address": ray, "envs_per_actor": envs_per_actor}
-        env_id = "envs:LobbyGreeting-v0"
+        env_id = f"envs:LobbyGreeting-{version}"
+        env_kwargs.pop("env_id", None)
     # "envs:" makes the process import (and so register) the envs package.
     return make_vec_env(env_id, n_envs=n_envs, seed=seed, vec_env_cls=cls,
-                        vec_env_kwargs=kwargs,
-                        env_kwargs={"scenario": scenario, "overrides": overrides})
+                        vec_env_kwargs=kwargs, env_kwargs=env_kwargs)
 
 
 def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: int,
@@ -148,10 +154,11 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     init = out / "bc_init.pt"
     if not init.is_file():
         shutil.copyfile(best, init)
-    dim = TFVT.from_checkpoint(init).config.feature_dim
-    overrides = {**(overrides or {}), "sensor.feature_dim": dim}
+    init_config = TFVT.from_checkpoint(init).config
+    overrides = {**(overrides or {}), "sensor.feature_dim": init_config.feature_dim}
     set_random_seed(seed)
-    vec = make_vec(scenario, n_envs, seed, overrides, ray, envs_per_actor)
+    vec = make_vec(scenario, n_envs, seed, overrides, ray, envs_per_actor,
+                   self_memory=init_config.use_self_memory)
     ckpt_dir = out / "checkpoints"
     latest = _latest_checkpoint(ckpt_dir) if resume else None
     if latest is not None:

@@ -395,8 +395,12 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
     @staticmethod
     def _obs(obs: dict[str, Tensor]) -> dict[str, Tensor]:
         # SB3 hands Box observations over as float tensors: restore the integer/bool keys.
-        return {"features": obs["features"].float(), "boxes": obs["boxes"].float(),
-                "classes": obs["classes"].long(), "mask": obs["mask"] > 0.5}
+        out = {"features": obs["features"].float(), "boxes": obs["boxes"].float(),
+               "classes": obs["classes"].long(), "mask": obs["mask"] > 0.5}
+        for k in ("addressed", "robot"):  # self-memory (LobbyGreeting-v1)
+            if k in obs:
+                out[k] = obs[k].float()
+        return out
 
     def _encode(self, obs: dict[str, Tensor]) -> SceneEncoding:
         """TFVT's encoding of ``obs``; reused per rollout row when the transformer is frozen."""

@@ -31,8 +31,13 @@ from policies.train.run_manifest import data_record, library_record
 VAL_NEGATIVES_PER_POSITIVE = 8.0
 """Negatives per positive in the validation sets (the test sets hold ~1:60)."""
 
-ABLATIONS = {"visual": "use_visual", "position": "use_position", "class": "use_class"}
+ABLATIONS = {"visual": "use_visual", "position": "use_position", "class": "use_class",
+             "self_memory": "use_self_memory"}
 """``--ablate`` names and the TFVTConfig switch each turns off."""
+
+PARALLEL_MIN_SAMPLES = 20_000
+"""Training samples (per epoch × epochs) from which ``processes=None`` trains on two processes:
+below it, starting the second process (~3 s) costs more than it saves."""
 
 
 class EpochConcat(ConcatDataset):
@@ -45,13 +50,16 @@ class EpochConcat(ConcatDataset):
 
 
 def build_model(preset: str, feature_dim: int, history: int, ablate: Sequence[str] = (),
-                library: ActionLibrary | None = None, **model_changes: Any) -> TFVT:
+                library: ActionLibrary | None = None, self_memory: bool = False,
+                **model_changes: Any) -> TFVT:
     """A fresh TFVT of ``preset`` for features of size ``feature_dim`` and N = ``history``.
 
-    Its action table is ``library``'s (None: the shipped one). ``model_changes`` overrides
-    other :class:`TFVTConfig` fields (e.g. ``dropout``).
+    Its action table is ``library``'s (None: the shipped one). ``self_memory``: the model reads
+    the robot's self-memory (v1 observations) unless ``ablate`` names ``"self_memory"``.
+    ``model_changes`` overrides other :class:`TFVTConfig` fields (e.g. ``dropout``).
     """
-    changes: dict[str, Any] = {"feature_dim": feature_dim, "history": history, **model_changes}
+    changes: dict[str, Any] = {"feature_dim": feature_dim, "history": history,
+                               "use_self_memory": bool(self_memory), **model_changes}
     for name in ablate:
         if name not in ABLATIONS:
             raise ValueError(f"--ablate {name!r}: expected one of {sorted(ABLATIONS)}")
@@ -101,7 +109,8 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
               weight_decay: float = 0.0, dropout: float | None = None,
               visual_dropout: float | None = None, visual_scale: float | None = None,
               action_targets: str = "expert", overwrite: bool = False,
-              in_progress: bool = False, max_episodes: int | None = None) -> dict[str, Any]:
+              in_progress: bool = False, max_episodes: int | None = None,
+              processes: int | None = None) -> dict[str, Any]:
     """Behaviour-clone TFVT on the union of ``data`` directories; return the manifest.
 
     ``out`` must be missing or empty unless ``resume`` (continue from ``out/last.pt``) or
@@ -114,6 +123,14 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
     imbalance, so the kept checkpoint is the one that best ranks rare positives. ``dropout``,
     ``visual_dropout`` and ``visual_scale`` override the preset's (None keeps it);
     ``action_targets`` is :attr:`policies.train.bc.BCConfig.action_targets`.
+
+    Datasets generated with the robot's self-memory (``--self-memory``, env v1) train a model
+    that reads it (``use_self_memory``), unless ``ablate`` names ``"self_memory"`` (the Table I
+    row "w/o self-memory"); mixing datasets with and without it is an error.
+
+    ``processes``: data-parallel training processes (:attr:`BCConfig.processes`); None = two
+    where two cores are free to use and the run is large enough to gain
+    (:data:`PARALLEL_MIN_SAMPLES`), else one.
 
     ``max_episodes``: use only the first ``max_episodes`` episodes (by seed) of each dataset,
     split by :func:`nested_split` (not :func:`envs.dataset.split_by_seed`), so that runs with
@@ -166,14 +183,21 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
     if len(train_ds) == 0:
         raise DatasetError(f"--data: no expert trigger in the training episodes of "
                            f"{[str(d) for d in data]}")
+    memory = {ds.self_memory for ds in datasets}
+    if len(memory) != 1:
+        raise DatasetError("--data: some datasets hold the robot's self-memory (generated with "
+                           "--self-memory) and some do not; train on one kind")
     changes = {k: v for k, v in (("dropout", dropout), ("visual_dropout", visual_dropout),
                                  ("visual_scale", visual_scale)) if v is not None}
-    model = build_model(preset, dims.pop(), history, ablate, library, **changes)
+    model = build_model(preset, dims.pop(), history, ablate, library,
+                        self_memory=memory.pop(), **changes)
+    if processes is None:
+        processes = 0 if len(train_ds) * epochs >= PARALLEL_MIN_SAMPLES else 1
     if not in_progress:
         claim_run_folder(out, overwrite=overwrite, command=command)
     cfg = BCConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                    weight_decay=weight_decay, select_by="val_trigger_ap", progress=progress,
-                   num_threads=2, action_targets=action_targets)
+                   num_threads=2, action_targets=action_targets, processes=processes)
     t0 = time.perf_counter()
     result = train_bc(model, train_ds, val_ds if len(val_ds) else None, out, cfg, resume=resume,
                       library=library)
@@ -192,7 +216,7 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
         "max_episodes": None if max_episodes is None else int(max_episodes),
         "split": "split_by_seed" if max_episodes is None else "nested",
         "best_epoch": result["best_epoch"], "best_val_trigger_ap": result["best_value"],
-        "wall_seconds": wall,
+        "wall_seconds": wall, "processes": result["processes"],
         "samples_per_second": len(train_ds) * epochs / wall if wall > 0 and epochs else None,
     }
     save_json(out / "manifest.json", manifest)

@@ -7,6 +7,9 @@ Measures, with a realistic token mask (history 10, M 20, D 512, about 5 valid to
   tokens) and untrimmed (all N·M tokens);
 * behaviour-cloning training throughput of the ``cpu`` preset at batch 64 (forward, eq. 8 loss,
   backward, Adam step), plus the cost of collating 64 float16 samples;
+* ``train_bc`` end to end on windows with real-data token counts (~1.8 per frame): one process
+  with 2 threads or 1, and two data-parallel processes of one thread, on an idle machine and
+  with another process keeping one core busy;
 * achieved training GFLOP/s (FLOPs counted with ``torch.utils.flop_counter.FlopCounterMode``)
   beside a plain 2048² fp32 matmul measured in the same run.
 
@@ -17,6 +20,8 @@ repeat is shown too). Run ``python benchmarks/bench_model.py --help`` for option
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Sequence
 
@@ -47,7 +52,8 @@ def sample(g: np.random.Generator, mean_tokens: float = 5.0) -> dict[str, np.nda
     """One observation window with Poisson(mean) valid tokens per frame (top-M slots)."""
     counts = np.clip(g.poisson(mean_tokens, N_FRAMES), 0, N_SLOTS)
     mask = (np.arange(N_SLOTS)[None, :] < counts[:, None]).astype(np.int8)
-    feats = g.standard_normal((N_FRAMES, N_SLOTS, FEAT_DIM)).astype(np.float16) * mask[..., None]
+    feats = np.zeros((N_FRAMES, N_SLOTS, FEAT_DIM), np.float16)  # drawn for valid slots only
+    feats[mask > 0] = g.standard_normal((int(mask.sum()), FEAT_DIM))
     x1, y1 = g.uniform(0, 0.8, (N_FRAMES, N_SLOTS)), g.uniform(0, 0.4, (N_FRAMES, N_SLOTS))
     boxes = np.stack([x1, y1, x1 + 0.15, y1 + 0.5], -1).astype(np.float32) * mask[..., None]
     classes = np.where(mask, np.where(g.random((N_FRAMES, N_SLOTS)) < 0.6, 1,
@@ -144,6 +150,66 @@ def bench_training(repeats: int, seed: int, batch_size: int = 64, untrimmed: boo
     return rows, info
 
 
+REAL_TOKENS_PER_FRAME = 1.8
+"""Mean valid tokens per frame in generated A-lobby data (17,470 tokens in 9,640 steps, 40
+episodes): the end-to-end BC rows use this, not the 5 of the model rows above."""
+GOAL_BC_SPS = 600.0  # issue #15: 2 idle cores
+
+
+class SyntheticWindows:
+    """A picklable dataset of :func:`sample` windows (data-parallel workers rebuild it)."""
+
+    def __init__(self, n: int, mean_tokens: float, seed: int):
+        self.n, self.mean_tokens, self.seed = n, mean_tokens, seed
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        return sample(np.random.default_rng([self.seed, i]), self.mean_tokens)
+
+
+def _busy_core() -> subprocess.Popen:
+    """Another process that keeps one core busy (the "loaded" case)."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def bench_bc_end_to_end(seed: int, samples: int) -> list[dict]:
+    """``train_bc`` samples/s of its second epoch: threads vs processes, idle vs one core busy.
+
+    The cpu preset at batch 64 on windows with real-data token counts; the figure is what
+    ``train_bc`` logs (loading, forward, loss, backward, gradient exchange, Adam).
+    """
+    import tempfile
+
+    from policies.train.bc import BCConfig, train_bc
+
+    data = SyntheticWindows(samples, REAL_TOKENS_PER_FRAME, seed)
+    setups = (("1 process x 2 threads", 1, 2), ("1 process x 1 thread", 1, 1),
+              ("2 processes x 1 thread", 2, None))
+    rows = []
+    for load in ("idle", "1 core busy"):
+        busy = _busy_core() if load != "idle" else None
+        try:
+            for name, procs, threads in setups:
+                torch.manual_seed(0)
+                model = TFVT(PRESETS["cpu"], *action_table())
+                with tempfile.TemporaryDirectory() as tmp:
+                    res = train_bc(model, data, None, tmp, BCConfig(
+                        epochs=2, batch_size=64, progress=False, processes=procs,
+                        num_threads=threads))
+                sps = res["history"][-1]["train_samples_per_s"]
+                goal = GOAL_BC_SPS if load == "idle" and procs == 2 else None
+                rows.append({"what": f"train_bc end to end, {name}, {load}", "preset": "cpu",
+                             "trim": "pack", "median": sps, "best": None, "unit": "samples/s",
+                             "goal": goal, "met": None if goal is None else bool(sps >= goal)})
+        finally:
+            if busy is not None:
+                busy.kill()
+                busy.wait()
+    return rows
+
+
 def fmt(x: float | None) -> str:
     if x is None:
         return ""
@@ -177,6 +243,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         torch.set_num_threads(old_threads)
     mm = np.concatenate([mm_before, mm_after])
     rows += train_rows
+    rows += bench_bc_end_to_end(args.seed, 640 if args.quick else 1920)
     achieved = info["pack"]["flops"] / info["pack"]["median_s"] / 1e9
     share = achieved / float(np.median(mm))
     rows.append({"what": "plain fp32 matmul 2048²", "preset": "-", "trim": "-",

@@ -568,3 +568,86 @@ def test_top_k_sampling_never_picks_an_excluded_action():
     assert torch.all(sample_top_k(logits, 10, u) != 0)
     assert torch.equal(sample_top_k(logits, 1, u), torch.full((4,), 3))
     assert torch.equal(argmax_action(logits), torch.full((4,), 3))
+
+
+# ---------------------------------------------------------------- length groups, dropout
+def test_length_groups_change_neither_outputs_nor_gradients():
+    # 40 samples of very different token counts: 2 length groups of 20 against one padded
+    # length; attention never mixes samples, so only the work differs.
+    obs = make_obs(b=40, seed=5)
+    outs, grads = [], []
+    for groups in (1, 4):
+        model = make_model()  # the same seeded weights both times, eval mode (no dropout)
+        model.attention_groups = groups
+        out = model(obs)
+        (out.trigger_logit.sum() + out.target_logits.clamp_min(-50).sum()
+         + out.action_logits.sum()).backward()
+        outs.append(out)
+        grads.append({n: p.grad.clone() for n, p in model.named_parameters()
+                      if p.grad is not None})
+    assert_outputs_close(*outs)
+    assert grads[0].keys() == grads[1].keys()
+    for name, g in grads[0].items():  # float rounding only, relative to the gradient's scale
+        assert torch.allclose(g, grads[1][name], rtol=0, atol=1e-6 * float(g.abs().max())), name
+
+
+def test_length_groups_sort_samples_by_token_count():
+    from policies.model.packing import build_grouped_layout
+
+    mask = torch.zeros(32, N, M, dtype=torch.bool)
+    for i in range(32):
+        mask[i, -1, : i % 7] = True
+    lay = build_grouped_layout(mask, "pack", max_groups=2)
+    assert len(lay.groups) == 2
+    counts = mask.flatten(1).sum(1)
+    assert counts[lay.samples[0]].max() <= counts[lay.samples[1]].min()
+    assert lay.groups[0].length < lay.groups[1].length
+    assert sorted(torch.cat(lay.samples).tolist()) == list(range(32))
+
+
+def test_dropout_keeps_the_expectation_and_the_rate():
+    from policies.model.tfvt import dropout
+
+    torch.manual_seed(0)
+    x = torch.ones(200_000)
+    y = dropout(x, 0.3, training=True)
+    assert abs(float((y == 0).float().mean()) - 0.3) < 0.005
+    assert abs(float(y.mean()) - 1.0) < 0.01
+    assert torch.equal(dropout(x, 0.3, training=False), x)
+
+
+# ---------------------------------------------------------------- self-memory (env v1)
+def with_memory(obs, seed: int = 1):
+    g = np.random.default_rng(seed)
+    b = obs["mask"].shape[0]
+    out = dict(obs)
+    out["addressed"] = torch.from_numpy(g.random((b, N, M, 2)).astype(np.float32))
+    out["robot"] = torch.from_numpy(g.random((b, N, 2)).astype(np.float32))
+    return out
+
+
+def test_self_memory_inputs_reach_the_model_only_when_switched_on():
+    obs = with_memory(make_obs(seed=2))
+    other = dict(obs, addressed=obs["addressed"].flip(-1), robot=1 - obs["robot"])
+    on = make_model(TINY.replace(use_self_memory=True))
+    assert on.token_proj.in_features == TINY.token_in_dim + 4
+    diff = (run(on, obs).trigger_logit - run(on, other).trigger_logit).abs().max()
+    assert diff > 1e-4
+    off = make_model()
+    assert_outputs_close(run(off, obs), run(off, other), atol=0)
+
+
+def test_self_memory_of_padding_tokens_is_ignored():
+    model = make_model(TINY.replace(use_self_memory=True))
+    obs = with_memory(make_obs(seed=3))
+    pad = ~obs["mask"].bool()
+    noisy = dict(obs, addressed=torch.where(pad[..., None], torch.full_like(obs["addressed"],
+                                                                             float("nan")),
+                                            obs["addressed"]))
+    assert_outputs_close(run(model, obs), run(model, noisy))
+
+
+def test_a_self_memory_model_names_the_missing_keys():
+    model = make_model(TINY.replace(use_self_memory=True))
+    with pytest.raises(KeyError, match="addressed"):
+        run(model, make_obs())

@@ -147,3 +147,47 @@ def test_on_epoch_can_stop_and_no_validation(tmp_path):
     assert seen == [0, 1] and len(res["history"]) == 2
     assert "val_loss" not in res["history"][0]
     assert os.path.exists(tmp_path / "best.pt")
+
+
+# ---------------------------------------------------------------- data-parallel processes
+def test_two_processes_train_as_one(tmp_path):
+    # No dropout: then each process's half-batch losses, divided by the whole batch's counts
+    # and summed, give the one-process gradients, so both runs follow the same path.
+    runs = []
+    for procs in (1, 2):
+        model = make_model(seed=3)
+        res = train_bc(model, Toy(40), Toy(12, seed=1), tmp_path / str(procs),
+                       fast_cfg(epochs=2, processes=procs))
+        assert res["processes"] == procs
+        runs.append((res["history"], model.eval()))
+    for one, two in zip(runs[0][0], runs[1][0]):
+        assert two["train_samples"] == one["train_samples"] == 40
+        for key in ("train_loss", "train_trigger", "train_target", "val_loss", "val_trigger_ap"):
+            assert two[key] == pytest.approx(one[key], rel=1e-4, abs=1e-6), key
+    # Compare what the models compute, not raw weights: the key bias gets a gradient of pure
+    # rounding noise (softmax ignores it), which Adam turns into lr-sized steps either way.
+    batch = collate([Toy(8, seed=2)[i] for i in range(8)])
+    with torch.no_grad():
+        a, b = runs[0][1](batch), runs[1][1](batch)
+    for name in ("trigger_logit", "action_logits", "pooled"):
+        assert torch.allclose(getattr(a, name), getattr(b, name), atol=1e-3), name
+    # Only the calling process writes the run's files.
+    assert json.loads((tmp_path / "2" / "history.json").read_text())[-1]["epoch"] == 1
+
+
+class FailsInWorker(Toy):
+    """A dataset that breaks in every process but the one that made it."""
+
+    def __init__(self, n: int):
+        super().__init__(n)
+        self.parent = os.getpid()
+
+    def __getitem__(self, i: int) -> dict:
+        if os.getpid() != self.parent:
+            raise ValueError("shard 7 is unreadable")
+        return super().__getitem__(i)
+
+
+def test_a_failing_worker_process_is_reported(tmp_path):
+    with pytest.raises(RuntimeError, match="shard 7 is unreadable"):
+        train_bc(make_model(), FailsInWorker(16), None, tmp_path, fast_cfg(processes=2))
