@@ -424,6 +424,7 @@ def cmd_learning_curve(args: argparse.Namespace) -> int:
                            online_episodes=args.online_episodes, epochs=args.epochs,
                            preset=args.preset, seed=args.seed, overrides=overrides,
                            progress=not args.no_progress, workers=args.workers,
+                           generate_kwargs={"self_memory": not args.paper_tokens},
                            command=_command_line(args))
     print(r["text"])
     print(f"written: {args.out}/results.json, learning_curve.md, learning_curve.png, "
@@ -639,6 +640,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override sensor.feature_dim (e.g. 16 for a quick run; default: the "
                         "scenario's, 512)")
     p.add_argument("--workers", type=int, default=2, help="processes generating the data")
+    p.add_argument("--paper-tokens", action="store_true",
+                   help="the paper's observation (LobbyGreeting-v0): no self-memory of the "
+                        "robot's own acts (default: v1, with it)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
     p = _command(sub, "visualize", cmd_visualize, "record a policy in the lobby to rerun (.rrd)")
