@@ -186,7 +186,7 @@ def threshold_average_precision(scores: Any, labels: Any, thresholds: Sequence[f
 
 
 def event_scores(step_times: Any, pred: Any, expert_trigger_times: Any, tolerance: float = 0.5,
-                 refractory: float = 0.0) -> dict[str, float]:
+                 refractory: float | Any = 0.0) -> dict[str, float]:
     """Event-level precision / recall / F1 of trigger decisions on one timeline (one episode).
 
     A predicted trigger is a true positive when it lies within ``±tolerance`` seconds of an
@@ -201,7 +201,9 @@ def event_scores(step_times: Any, pred: Any, expert_trigger_times: Any, toleranc
         expert_trigger_times: (E,) seconds of the expert's triggers.
         tolerance: matching window half-width, seconds (inclusive).
         refractory: predictions less than this many seconds after the previous kept prediction
-            are dropped first (0 keeps all), e.g. the robot's busy time after it initiates.
+            are dropped first (0 keeps all), e.g. the robot's busy time after it initiates; a
+            (T,) array gives each step's own (the duration of the action it would start), and a
+            kept prediction then blocks the seconds of *its* step.
 
     Returns:
         dict with ``precision``, ``recall``, ``f1`` and the counts ``tp``, ``n_pred``,
@@ -211,12 +213,15 @@ def event_scores(step_times: Any, pred: Any, expert_trigger_times: Any, toleranc
     p = np.asarray(pred).reshape(-1).astype(bool)
     if t.shape != p.shape:
         raise ValueError(f"step_times and pred differ in length: {t.size} vs {p.size}")
-    pt = np.sort(t[p])
-    if refractory > 0 and pt.size:
-        kept = [pt[0]]
-        for x in pt[1:]:
-            if x - kept[-1] >= refractory:
+    busy = np.broadcast_to(np.asarray(refractory, dtype=np.float64), t.shape)
+    order = np.argsort(t[p], kind="stable")
+    pt, pb = t[p][order], busy[p][order]
+    if pt.size and np.any(pb > 0):
+        kept, free_at = [], -np.inf
+        for x, b in zip(pt, pb):
+            if x >= free_at - 1e-9:  # the robot is free again (steps are sums of 0.25 s)
                 kept.append(x)
+                free_at = x + b
         pt = np.asarray(kept)
     et = np.sort(np.asarray(expert_trigger_times, dtype=np.float64).reshape(-1))
     tol = float(tolerance) + 1e-9  # step times are sums of 0.25 s: don't lose an exact 0.5 s

@@ -39,7 +39,8 @@ from policies.train.validation import (
 
 def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
                     threshold: float | None, library: ActionLibrary,
-                    threshold_chosen_on: str = "validation") -> dict[str, Any]:
+                    threshold_chosen_on: str = "validation",
+                    actor_threshold: float | None = None) -> dict[str, Any]:
     """Table I metrics on a scored test set: the paper's samples (every positive, all negatives).
 
     Args:
@@ -50,6 +51,12 @@ def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
         library: the action library of the model and the dataset (the run's,
             :func:`policies.train.run_manifest.run_library`): the categories compared are its.
         threshold_chosen_on: what ``threshold`` was chosen on, for the report.
+        actor_threshold: H_a on 1 - p̂(NULL), chosen on the same validation data, for the
+            ``actor_calibrated`` mode (None: that mode is left out). The paper's actor-only
+            mode samples the actor's pick (top-k, NULL included): trained on 1:4 negatives and
+            tested at ~1:60, its NULL is under-weighted and it over-fires, where the trigger
+            head's threshold is calibrated on validation data; ``actor_calibrated`` gives the
+            actor the same calibration (initiate iff 1 - p̂(NULL) >= H_a).
 
     Raises:
         ValueError: on a NaN or infinite threshold.
@@ -75,11 +82,19 @@ def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
     actor_pred = scores["actor_pick"][rows] != 0
     p, r, f = precision_recall_f1(actor_pred.astype(float), y, 0.5)
     res["actor_only"] = {"precision": p, "recall": r, "f1": f}
+    if actor_threshold is not None:
+        p, r, f = precision_recall_f1(scores["actor"][rows], y, actor_threshold)
+        res["actor_calibrated"] = {"precision": p, "recall": r, "f1": f,
+                                   "ap": average_precision(scores["actor"][rows], y),
+                                   "threshold": float(actor_threshold)}
     both = ((trig >= threshold) & actor_pred).astype(float)
     p, r, f = precision_recall_f1(both, y, 0.5)
     res["trigger_actor"] = {"precision": p, "recall": r, "f1": f}
     # Event level: every step of each test episode, a trigger within +-0.5 s of the expert's.
-    events = []
+    # Raw: every firing step counts. "busy": as the robot acts, a firing step starts the action
+    # the model picks and the robot is busy for its duration, so the steps inside are no acts.
+    events, events_busy = [], []
+    durations = np.array([library.duration(k) if k else 0.0 for k in range(len(library))])
     lib = library
     pred_cat, exp_cat = [], []
     for shard in shards:
@@ -89,10 +104,14 @@ def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
         expert_ids = np.asarray(sh["expert"][:, 0])
         fired = scores["trigger"][sel] >= threshold
         events.append(event_scores(t, fired, t[expert_ids > 0], tolerance=0.5))
+        busy = durations[np.asarray(scores["argmax_action"][sel], np.int64)]
+        events_busy.append(event_scores(t, fired, t[expert_ids > 0], tolerance=0.5,
+                                        refractory=busy))
         for k in np.flatnonzero(expert_ids > 0):
             pred_cat.append(lib.actions[int(scores["argmax_action"][sel][k])].category)
             exp_cat.append(lib.actions[int(expert_ids[k])].category)
     res["event"] = combine_event_scores(events)
+    res["event_busy"] = combine_event_scores(events_busy)
     res["category_agreement"] = category_agreement(pred_cat, exp_cat) if pred_cat else float(
         "nan")
     res["_curve"] = {"scores": trig.tolist(), "labels": y.tolist()}
@@ -114,9 +133,10 @@ def evaluate_run(run: str | os.PathLike[str], data: str | os.PathLike[str],
                            f"{model.config.feature_dim}")
     scenario = ds.manifest.get("scenario")
     threshold = operating_threshold(run, scenario, model, manifest)
+    actor_threshold = operating_threshold(run, scenario, model, manifest, score="actor")
     chosen_on = threshold_source(run, scenario, manifest)
     scores = score_steps(model, ds, range(len(ds.shards)), progress=progress)
-    res = offline_metrics(scores, ds, threshold, library, chosen_on)
+    res = offline_metrics(scores, ds, threshold, library, chosen_on, actor_threshold)
     if write:
         name = Path(data).name
         save_text(run / f"eval_{name}.md", format_report(res, run, data))
@@ -132,15 +152,20 @@ def format_report(res: dict[str, Any], run, data) -> str:
              f"paper's test set); threshold H = {res['threshold']:.3f} (max F1 on "
              f"{res['threshold_chosen_on']}).", "",
              "| mode | precision | recall | AP | AR | F1 |", "|---|---:|---:|---:|---:|---:|"]
-    for mode in ("trigger_only", "actor_only", "trigger_actor"):
+    for mode in ("trigger_only", "actor_only", "actor_calibrated", "trigger_actor"):
+        if mode not in res:
+            continue
         m = res[mode]
         ap = f"{m['ap']:.3f}" if "ap" in m else "-"
         ar = f"{m['ar']:.3f}" if "ar" in m else "-"
         lines.append(f"| {mode} | {m['precision']:.3f} | {m['recall']:.3f} | {ap} | {ar} | "
                      f"{m['f1']:.3f} |")
-    ev = res["event"]
+    ev, eb = res["event"], res["event_busy"]
     lines += ["", f"Event level (a trigger within ±0.5 s of the expert's): precision "
-              f"{ev['precision']:.3f}, recall {ev['recall']:.3f}, F1 {ev['f1']:.3f}.",
+              f"{ev['precision']:.3f}, recall {ev['recall']:.3f}, F1 {ev['f1']:.3f} counting "
+              f"every firing step; as the robot acts (busy for the picked action's duration "
+              f"after it fires, so the steps inside start nothing): precision "
+              f"{eb['precision']:.3f}, recall {eb['recall']:.3f}, F1 {eb['f1']:.3f}.",
               f"Action-category agreement with the expert at its triggers: "
               f"{res['category_agreement']:.3f} (categories: {', '.join(CATEGORIES)})."]
     return "\n".join(lines) + "\n"

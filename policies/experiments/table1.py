@@ -1,7 +1,8 @@
 """``lobby-sim table1``: the paper's Table I, regenerated in simulation.
 
-Generates A- and B-lobby train and test data (test seeds never overlap train seeds), trains the
-full TFVT, its three ablations (without v, without the position embedding, without the class
+Generates A- and B-lobby train and test data with the robot's self-memory (env v1; test seeds
+never overlap train seeds), trains the full TFVT (ours), the paper's setting, the model without
+self-memory, its three ablations (without v, without the position embedding, without the class
 embedding), the single-frame TFVT (history 1) and the clip-level R(2+1)D-style video baseline on
 the union of both lobbies' training data (as the paper trained one model on both), and reports
 Precision / Recall / AP / AR / F1 per inference mode and lobby, in the paper's layout, with the
@@ -55,12 +56,32 @@ PAPER: dict[tuple[str, str], tuple[tuple, tuple]] = {
 
 METHODS: dict[str, dict[str, Any]] = {
     "TFVT-HRI": {"ablate": [], "history": 10},
+    "w/o self-memory": {"ablate": ["self_memory"], "history": 10},
+    "paper's setting": {"ablate": ["self_memory"], "history": 10, "action_targets": "label"},
     "w/o v": {"ablate": ["visual"], "history": 10},
     "w/o Pos. Emb.": {"ablate": ["position"], "history": 10},
     "w/o Cls. Emb.": {"ablate": ["class"], "history": 10},
     "single-frame TFVT": {"ablate": [], "history": 1},
 }
-"""The TFVT variants of the table (the video baseline is trained separately)."""
+"""The TFVT variants of the table (the video baseline is trained separately).
+
+``TFVT-HRI`` is ours: the paper's model reading the robot's self-memory (env v1) as well, with
+the action term against the expert's choice among equivalent actions. ``paper's setting`` is
+the paper's: its tokens only (no self-memory) and one-hot action labels, as a human-labelled
+dataset has them. The ablations (w/o v, w/o Pos. Emb., w/o Cls. Emb., single frame) leave one
+part out of *ours*."""
+
+ROW_NOTES = (
+    "Rows: **TFVT-HRI** is ours: the paper's model with the robot's self-memory of its own "
+    "acts in each token (LobbyGreeting-v1) and the action loss against the expert's choice "
+    "distribution among equivalent actions (the scripted expert's sampling weights, which no "
+    "human-labelled dataset has). **w/o self-memory** is the same without the self-memory "
+    "(the paper's tokens). **paper's setting** is the paper's: its tokens and one-hot action "
+    "labels; compare it with the paper's TFVT-HRI rows. The ablations leave one part out of "
+    "ours. Modes: *actor_only* is the paper's (the actor's top-5 sampled pick, NULL included, "
+    "is the trigger); *actor_calibrated* initiates iff 1 - p̂(NULL) >= H_a, H_a chosen at max "
+    "F1 on the validation episodes like the trigger threshold H (ours: the actor trained at 1:4 "
+    "negatives and tested at ~1:60 over-fires without it).")
 
 
 @dataclass(frozen=True)
@@ -81,8 +102,9 @@ SCALES = {
                    workers=1),
     # The demo's scale: minutes, to show the pipeline end to end (numbers are noisy).
     "tiny": Scale(train_episodes=10, test_episodes=4, epochs=3, video_epochs=2, feature_dim=128),
-    # Under an hour on 2 CPU cores.
-    "small": Scale(train_episodes=80, test_episodes=30, epochs=28, video_epochs=3),
+    # Under an hour on 2 CPU cores; the episodes per lobby from the learning curve
+    # (docs/learning_curve.md).
+    "small": Scale(train_episodes=320, test_episodes=30, epochs=20, video_epochs=3),
     # Closer to the paper's ~3900 positives; for a GPU machine.
     "paper": Scale(train_episodes=1200, test_episodes=200, epochs=30, video_epochs=15),
 }
@@ -106,6 +128,29 @@ def format_table(rows: dict[tuple[str, str], dict[str, dict[str, float]]]) -> st
             m = by_lobby.get(lob, {})
             cells += [_fmt(m.get(k)) for k in ("precision", "recall", "ap", "ar", "f1")]
         lines.append(f"| {method} | {mode} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def format_events(details: dict[str, dict[str, dict[str, Any]]]) -> str:
+    """Event-level trigger-only scores per method and lobby: raw, and as the robot acts.
+
+    Raw counts every firing step as an act; "busy" lets a firing step start the picked action
+    and ignores the steps while it runs (what the robot does). Category: agreement of the picked
+    action's category with the expert's at the expert's triggers.
+    """
+    lines = ["| Method | A event P / R / F1 (raw) | A event P / R / F1 (busy) | A category | "
+             "B event P / R / F1 (raw) | B event P / R / F1 (busy) | B category |",
+             "|---|---|---|---:|---|---|---:|"]
+    for method, by_lobby in details.items():
+        cells = []
+        for lob in LOBBIES:
+            res = by_lobby.get(lob, {})
+            for key in ("event", "event_busy"):
+                ev = res.get(key)
+                cells.append("-" if not ev else " / ".join(
+                    _fmt(ev[k]) for k in ("precision", "recall", "f1")))
+            cells.append(_fmt(res.get("category_agreement")))
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -161,7 +206,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
                 if not (d / "manifest.json").is_file():
                     generate(d, lob, n, s0, resume=d.exists(), overrides=over,
                              progress=progress, video=video, executor=executor,
-                             command=f"table1 --scale {scale}")
+                             command=f"table1 --scale {scale}", self_memory=True)
                 timings[f"generate {lob} {split}"] = time.perf_counter() - t
                 data[lob][split] = d
     train_dirs = [data[lob]["train"] for lob in LOBBIES]
@@ -175,6 +220,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
             # An interrupted run (INCOMPLETE, no manifest yet) continues from its last epoch.
             train_run(train_dirs, run, ablate=spec["ablate"], history=spec["history"],
                       epochs=sc.epochs, seed=seed, progress=progress, resume=run.exists(),
+                      action_targets=spec.get("action_targets", "expert"),
                       command=f"table1 --scale {scale}")
         timings[f"train {method}"] = time.perf_counter() - t
         details[method] = {}
@@ -182,7 +228,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
             res = _evaluation(run, data[lob]["test"], progress)
             details[method][lob] = {k: v for k, v in res.items() if k != "_curve"}
             modes = ("trigger_only",) if method == "single-frame TFVT" else (
-                "trigger_only", "actor_only", "trigger_actor")
+                "trigger_only", "actor_only", "actor_calibrated", "trigger_actor")
             for mode in modes:
                 rows.setdefault((method, mode), {})[lob] = res[mode]
     if video:
@@ -201,8 +247,11 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         "Trained on the A- and B-lobby training episodes together, tested on held-out seeds of "
         "each lobby; every positive and all negatives of the test episodes (as the paper's "
         "135k-negative test set); threshold of maximum F1 chosen on the validation episodes of "
-        "the same lobby (the video baseline is trained per lobby).", "",
+        "the same lobby (the video baseline is trained per lobby).", "", ROW_NOTES, "",
         format_table(rows), "",
+        "Event level, trigger-only at the same threshold (a trigger within ±0.5 s of the "
+        "expert's; *busy*: the robot is busy for the picked action's duration after it fires):",
+        "", format_events({m: d for m, d in details.items() if m in METHODS}), "",
         "Data (steps / expert triggers): " + "; ".join(
             f"{lob} train {counts[lob]['train']['steps']} / {counts[lob]['train']['positives']},"
             f" test {counts[lob]['test']['steps']} / {counts[lob]['test']['positives']}"

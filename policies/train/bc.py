@@ -12,7 +12,11 @@ history, for ``resume=True``), ``history.json``, ``loss_curve.png`` and ``bc_con
 Repeatability: each epoch reseeds torch's global RNG (dropout) and the shuffle generator from
 ``(seed, epoch)``, and calls ``train_dataset.set_epoch(epoch)`` when the dataset has it (fresh
 negatives each epoch). A run resumed from ``last.pt`` therefore continues exactly as the
-uninterrupted run would have (given the same data and thread count).
+uninterrupted run would have (given the same data, thread count and number of processes).
+
+Speed (``BCConfig.processes``, :mod:`policies.train.data_parallel`): on CPU the small cpu preset
+trains faster, and degrades gracefully when another job takes a core, as two processes of one
+thread each than as one process of two threads (``lobby-sim bench model``).
 """
 
 from __future__ import annotations

@@ -25,6 +25,7 @@ import multiprocessing as mp
 import os
 import pickle
 import shutil
+import signal
 import tempfile
 import traceback
 from collections.abc import Callable, Sequence
@@ -112,6 +113,8 @@ class Group:
 
 def _child(rank: int, world: int, store: str, payload: bytes, errors: Any) -> None:
     """Entry point of a spawned rank: join the group, run ``fn(group, *args)``, leave."""
+    # Ctrl-C is rank 0's to handle (one line, exit 130); it then stops this process.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
     try:
         fn, args = pickle.loads(payload)

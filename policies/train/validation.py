@@ -137,9 +137,15 @@ def _validation_sets(run: Path, manifest: dict[str, Any], scenario: str | None
     return out, what
 
 
+SCORES = ("trigger", "actor")
+"""What a threshold can be chosen for: σ(ŷ) (trigger-only, trigger-actor) or 1 - p̂(NULL) (the
+calibrated actor-only mode, :func:`policies.eval.offline.offline_metrics`)."""
+
+
 def validation_threshold(model: TFVT, run: str | os.PathLike[str], scenario: str | None = None,
-                         manifest: dict[str, Any] | None = None) -> float:
-    """The max-F1 trigger threshold on the run's validation episodes.
+                         manifest: dict[str, Any] | None = None, score: str = "trigger"
+                         ) -> float:
+    """The max-F1 threshold of ``score`` (:data:`SCORES`) on the run's validation episodes.
 
     With ``scenario``, only the validation episodes of datasets of that scenario count: a robot
     is tuned in the lobby it serves, and one threshold for a bright and a backlit lobby fits
@@ -151,11 +157,14 @@ def validation_threshold(model: TFVT, run: str | os.PathLike[str], scenario: str
         run: the run directory (its data is found from there, whatever the working directory).
         scenario: the lobby, or None for all validation episodes.
         manifest: the run's manifest (read when None).
+        score: ``"trigger"`` (σ(ŷ)) or ``"actor"`` (1 - p̂(NULL)).
 
     Raises:
         RunError: when the run has no validation episodes, their dataset is gone, or they hold
             no expert trigger (max F1 is undefined then).
     """
+    if score not in SCORES:
+        raise ValueError(f"score: expected one of {SCORES}, got {score!r}")
     run = Path(run)
     manifest = read_manifest(run) if manifest is None else manifest
     sets, what = _validation_sets(run, manifest, scenario)
@@ -164,7 +173,7 @@ def validation_threshold(model: TFVT, run: str | os.PathLike[str], scenario: str
         scores = score_steps(model, ds, shards)
         idx = sample_index(ds, shards)
         pairs = np.concatenate([idx.positives, idx.negatives])
-        s_all.append(scores["trigger"][step_rows(scores, pairs)])
+        s_all.append(scores[score][step_rows(scores, pairs)])
         y_all.append(np.r_[np.ones(len(idx.positives)), np.zeros(len(idx.negatives))])
     s, y = np.concatenate(s_all), np.concatenate(y_all)
     if not y.sum():
@@ -187,12 +196,13 @@ hold thresholds chosen without validation data)."""
 
 
 def operating_threshold(run: str | os.PathLike[str], scenario: str | None = None,
-                        model: TFVT | None = None, manifest: dict[str, Any] | None = None
-                        ) -> float:
+                        model: TFVT | None = None, manifest: dict[str, Any] | None = None,
+                        score: str = "trigger") -> float:
     """A BC run's operating point H in ``scenario``: :func:`validation_threshold`'s.
 
-    It depends on the run alone, so it is computed once per scenario and kept beside the
-    checkpoint (``val_threshold.json``, recomputed when ``best.pt`` changes).
+    It depends on the run alone, so it is computed once per scenario (and score) and kept
+    beside the checkpoint (``val_threshold.json``, recomputed when ``best.pt`` changes).
+    ``score="actor"`` gives the calibrated actor-only mode's threshold on 1 - p̂(NULL).
 
     Raises:
         RunError: as :func:`validation_threshold` (there is no default threshold).
@@ -204,12 +214,14 @@ def operating_threshold(run: str | os.PathLike[str], scenario: str | None = None
     if cached.get("best_mtime") != best_mtime or cached.get("format") != CACHE_FORMAT:
         cached = {"format": CACHE_FORMAT, "best_mtime": best_mtime, "thresholds": {}}
     key = scenario or "*"
+    if score != "trigger":  # the trigger's keys stay as they were (older caches remain valid)
+        key = f"{score}:{key}"
     thresholds = cached.setdefault("thresholds", {})
     if key in thresholds:
         return float(thresholds[key])
     if model is None:
         model = TFVT.from_checkpoint(run / "best.pt").eval()
-    thresholds[key] = validation_threshold(model, run, scenario, manifest)
+    thresholds[key] = validation_threshold(model, run, scenario, manifest, score)
     save_json(cache, cached)
     return thresholds[key]
 

@@ -113,3 +113,16 @@ def test_category_agreement():
     assert math.isnan(category_agreement([], []))
     with pytest.raises(ValueError):
         category_agreement(["a"], ["a", "b"])
+
+
+def test_event_scores_with_each_steps_busy_time():
+    # Fires at every step from 1.0 to 3.0 s; the action started at 1.0 s lasts 1.5 s, so the
+    # robot acts again at 2.5 s, whose action lasts 0.25 s, then at 2.75 s and 3.0 s.
+    t = np.arange(0, 4.01, 0.25)
+    fired = (t >= 1.0) & (t <= 3.0)
+    busy = np.where(t == 1.0, 1.5, 0.25)
+    r = event_scores(t, fired, [1.0, 2.5], tolerance=0.0, refractory=busy)
+    assert (r["n_pred"], r["tp"]) == (4, 2)
+    assert r["precision"] == 0.5 and r["recall"] == 1.0
+    # A scalar busy time is the same for every step.
+    assert event_scores(t, fired, [1.0], 0.0, refractory=1.5)["n_pred"] == 2

@@ -12,6 +12,10 @@ def test_demo_pipeline_writes_report_and_recording(tmp_path):
     report = run_demo(tmp_path / "demo", scale="micro", progress=False)
     text = report.read_text()
     assert "Table I" in text and "| TFVT-HRI | trigger_only |" in text
+    table = (tmp_path / "demo" / "table1" / "table1.md").read_text()
+    for row in ("| w/o self-memory | trigger_only |", "| paper's setting | trigger_only |",
+                "A event P / R / F1 (busy)"):
+        assert row in table, row
     assert "| reactive |" in text and "rerun " in text
     rrd = tmp_path / "demo" / "demo.rrd"
     assert rrd.is_file()

@@ -67,7 +67,9 @@ def _fake_scorer(out, dirs, trigger_score):
                 s = np.where(expert, 0.0, 1.0)
             items += [(i, k) for k in range(sh.steps)]
             trig.append(s)
-        return {"items": np.asarray(items, np.int64), "trigger": np.concatenate(trig)}
+        trig = np.concatenate(trig)
+        # The actor's score (1 - p(NULL)) ranks the same steps at half the trigger's level.
+        return {"items": np.asarray(items, np.int64), "trigger": trig, "actor": trig / 2}
 
     return score
 
@@ -88,6 +90,10 @@ def test_threshold_is_chosen_on_the_same_lobbys_validation_episodes(run, monkeyp
     assert validation_threshold(None, out, "elsewhere") == pytest.approx(0.3)
     assert "none of elsewhere" in validation.threshold_source(out, "elsewhere")
     assert validation.threshold_source(out, "a_lobby") == "the validation episodes of a_lobby"
+    # The calibrated actor-only mode's threshold is chosen the same way on 1 - p(NULL).
+    assert validation_threshold(None, out, "a_lobby", score="actor") == pytest.approx(0.4)
+    with pytest.raises(ValueError, match="score"):
+        validation_threshold(None, out, "a_lobby", score="target")
 
 
 def test_threshold_is_the_brute_force_max_f1_of_the_validation_samples(run, monkeypatch):
