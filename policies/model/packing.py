@@ -154,6 +154,12 @@ class GroupedLayout(NamedTuple):
     order: Tensor | None
 
 
+def one_group(lay: Layout) -> GroupedLayout:
+    """A plain layout as a grouped one: a single group, in the batch's order."""
+    return GroupedLayout([lay], [torch.arange(lay.batch, device=lay.src.device)], [0], [0],
+                         lay.src, lay.valid, lay.frame, None)
+
+
 def length_groups(counts: Tensor, max_groups: int, min_size: int = 16) -> list[Tensor]:
     """Split samples into at most ``max_groups`` groups of similar token count.
 
@@ -181,9 +187,7 @@ def build_grouped_layout(mask: Tensor, mode: str, max_groups: int = 1) -> Groupe
     bsz, n_frames, n_slots = mask.shape
     per = n_frames * n_slots
     if mode != "pack" or max_groups <= 1:
-        lay = build_layout(mask, mode)
-        return GroupedLayout([lay], [torch.arange(bsz, device=mask.device)], [0], [0],
-                             lay.src, lay.valid, lay.frame, None)
+        return one_group(build_layout(mask, mode))
     groups = length_groups(mask.reshape(bsz, per).sum(dim=1), max_groups)
     lays, offsets, q_offsets, srcs = [], [], [], []
     n = n_q = 0

@@ -51,6 +51,7 @@ from policies.model.packing import (
     Layout,
     attention_masks,
     build_grouped_layout,
+    one_group,
     place_rows,
     take_rows,
     trim_mode,
@@ -340,7 +341,7 @@ class _PostLNBlock(nn.Module):
             (n, d), or (n_q, d) with ``last`` (each group's ``q_sel`` order, group after group).
         """
         if isinstance(lay, Layout):
-            lay, attn_mask = _one_group(lay), [attn_mask]
+            lay, attn_mask = one_group(lay), [attn_mask]
         d = x.shape[1]
         w, b = self.qkv.weight, self.qkv.bias
         if not last:
@@ -394,12 +395,6 @@ class _PostLNBlock(nn.Module):
         p_attn = self.attention_dropout if self.training else 0.0
         a = F.scaled_dot_product_attention(qh, k, v, attn_mask=attn_mask, dropout_p=p_attn)
         return take_rows(a.transpose(1, 2).reshape(bsz * n_q, d), out_pos)
-
-
-def _one_group(lay: Layout) -> GroupedLayout:
-    """A plain layout as a grouped one with a single group in the batch's order."""
-    return GroupedLayout([lay], [torch.arange(lay.batch, device=lay.src.device)], [0], [0],
-                         lay.src, lay.valid, lay.frame, None)
 
 
 class TFVT(nn.Module):
@@ -538,8 +533,8 @@ class TFVT(nn.Module):
             trim: which padding tokens to leave out of the transformer; the outputs are the same
                 (up to float rounding), only the work differs. ``"slots"``: token slots (and whole
                 frames) that are padding in every sample of the batch. ``"pack"``: every padding
-                token (per sample; attention pads each sample to the batch's largest valid
-                count), never more work than ``"slots"``. ``True`` = ``"pack"``; ``False`` or
+                token (per sample; attention pads each sample to the largest valid count of
+                its length group, :attr:`attention_groups`), never more work than ``"slots"``. ``True`` = ``"pack"``; ``False`` or
                 ``"none"``: all N·M tokens.
             return_tokens: also return per-token outputs o_i^(t) (B, N, M, d); this makes the last
                 block compute every position, so it is slower.
