@@ -534,8 +534,8 @@ class TFVT(nn.Module):
                 (up to float rounding), only the work differs. ``"slots"``: token slots (and whole
                 frames) that are padding in every sample of the batch. ``"pack"``: every padding
                 token (per sample; attention pads each sample to the largest valid count of
-                its length group, :attr:`attention_groups`), never more work than ``"slots"``. ``True`` = ``"pack"``; ``False`` or
-                ``"none"``: all N·M tokens.
+                its length group, :attr:`attention_groups`), never more work than ``"slots"``.
+                ``True`` = ``"pack"``; ``False`` or ``"none"``: all N·M tokens.
             return_tokens: also return per-token outputs o_i^(t) (B, N, M, d); this makes the last
                 block compute every position, so it is slower.
 
