@@ -57,7 +57,7 @@ def run_demo(out: str | os.PathLike[str], scale: str = "tiny", progress: bool = 
     rec = visualize("a_lobby", str(run), RECORD_SECONDS[scale], ONLINE_SEED, out / "demo.rrd",
                     command=command)
     stamps["rerun recording"] = time.perf_counter() - t
-    env = gym.make("LobbyGreeting-v0", overrides={"arrivals.rate_per_minute": 12.0})
+    env = gym.make("LobbyGreeting-v1", overrides={"arrivals.rate_per_minute": 12.0})
     _, info = env.reset(seed=3)
     for _ in range(40):  # 10 s with the expert acting, for the picture
         _, _, _, _, info = env.step(info["expert_action"])
