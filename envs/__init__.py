@@ -10,6 +10,8 @@ Their entry point is :func:`envs.lobby_env.make_env`, which returns a :class:`Lo
 
 from __future__ import annotations
 
+import warnings
+
 from gymnasium.envs.registration import register, registry
 
 from envs.lobby_env import LobbyGreetingEnv
@@ -44,5 +46,9 @@ def _register() -> None:
 
 
 _register()
+
+# v0 stays the paper's observation on purpose (v1 adds the robot's self-memory); gymnasium's
+# "is out of date, consider upgrading" notice on every gym.make of a v0 id is not true here.
+warnings.filterwarnings("ignore", message=r".*LobbyGreeting-(ALobby-|BLobby-)?v0 is out of date")
 
 __all__ = ["ENV_IDS", "PRESET_IDS", "SELF_MEMORY_IDS", "LobbyGreetingEnv"]
