@@ -87,7 +87,10 @@ def test_ctrl_c_exits_130_with_one_line_saying_what_was_kept(argv, needle, monke
 def test_sigint_during_generate_exits_130_and_resume_finishes_it(tmp_path):
     out = tmp_path / "data"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONHASHSEED": "0"}
-    cmd = [sys.executable, "-c", "import sys; from policies.cli.main import main; "
+    # Python keeps SIGINT ignored in a child started while its parent ignores it (an earlier
+    # test's worker set-up, a background shell): restore the default handler, as a terminal has.
+    cmd = [sys.executable, "-c", "import signal, sys; signal.signal(signal.SIGINT, "
+           "signal.default_int_handler); from policies.cli.main import main; "
            "sys.exit(main(sys.argv[1:]))", "generate", "--episodes", "40", "--out", str(out),
            "--set", "sensor.feature_dim=16", "--set", "episode.seconds=20"]
     proc = subprocess.Popen(cmd, env=env, cwd=tmp_path, stdout=subprocess.PIPE,
