@@ -30,7 +30,18 @@ from torch import Tensor
 
 from policies.model.tfvt import TFVTOutput
 
-__all__ = ["tfvt_loss"]
+__all__ = ["loss_counts", "tfvt_loss"]
+
+
+def loss_counts(output: TFVTOutput, labels: Mapping[str, Tensor]) -> Tensor:
+    """(3,) float counts the loss terms divide by: samples, positives, labelled person slots.
+
+    Summed over the parts of a batch, they are the ``totals`` of :func:`tfvt_loss`.
+    """
+    y = labels["trigger"].to(output.trigger_logit.device, torch.float32).reshape(-1)
+    pairs = (output.target_mask.to(torch.float32) * y[:, None]).sum()
+    return torch.stack([torch.tensor(float(y.numel())), y.sum().detach().cpu(),
+                        pairs.detach().cpu()])
 
 
 def tfvt_loss(output: TFVTOutput, labels: Mapping[str, Tensor], trigger_weight: float = 5.0,
@@ -67,8 +78,7 @@ def tfvt_loss(output: TFVTOutput, labels: Mapping[str, Tensor], trigger_weight: 
     # Only positives' valid person slots carry a target label.
     w = output.target_mask.to(torch.float32) * y[:, None]
     if totals is None:
-        totals = torch.stack([torch.tensor(float(y.numel())), y.sum().detach().cpu(),
-                              w.sum().detach().cpu()])
+        totals = loss_counts(output, labels)
     n_samples, n_pos, n_pairs = (float(t) for t in totals)
     trigger = F.binary_cross_entropy_with_logits(output.trigger_logit, y,
                                                  reduction="sum") / max(n_samples, 1.0)

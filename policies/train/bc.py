@@ -37,7 +37,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from lobby_sim.actions import ActionLibrary
 from lobby_sim.atomic_write import json_safe, save_figure, save_json
 from policies.common.metrics import average_precision
-from policies.model.losses import tfvt_loss
+from policies.model.losses import loss_counts, tfvt_loss
 from policies.model.tfvt import TFVT
 from policies.train.data_parallel import Group, run_parallel, usable_cores
 
@@ -236,7 +236,7 @@ def evaluate(model: TFVT, dataset: Dataset, batch_size: int = 128, trigger_weigh
                                      totals=torch.ones(3))
                 for k in ("trigger", "action", "target"):
                     sums[k] += float(parts[k])
-                sums["pairs"] += float((out.target_mask.float() * batch["trigger"][:, None]).sum())
+                sums["pairs"] += float(loss_counts(out, batch)[2])
                 scores.append(torch.sigmoid(out.trigger_logit).cpu().numpy())
                 labels.append(batch["trigger"].cpu().numpy())
                 n += int(out.trigger_logit.shape[0])
@@ -415,10 +415,7 @@ def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset
             output = model(batch, trim=cfg.trim)
             totals = None
             if group.world > 1:
-                w = output.target_mask.to(torch.float32) * batch["trigger"][:, None]
-                totals = group.all_sum(torch.stack([
-                    torch.tensor(float(batch["trigger"].numel())),
-                    batch["trigger"].sum().cpu(), w.sum().cpu()]))
+                totals = group.all_sum(loss_counts(output, batch))
             loss, parts = tfvt_loss(output, batch, trigger_weight=cfg.trigger_weight,
                                     action_choices=choices, totals=totals)
             opt.zero_grad(set_to_none=True)
