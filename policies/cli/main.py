@@ -84,7 +84,7 @@ def _interrupted(args: argparse.Namespace) -> str:
     if args.command == "finetune":
         return (f"interrupted; {out} keeps its latest checkpoint and is marked INCOMPLETE: "
                 "run the same command with --resume to finish it")
-    if args.command in ("table1", "demo", "learning-curve"):
+    if args.command in ("table1", "demo", "learning-curve", "make-pretrained"):
         return "interrupted; running the same command again reuses the finished steps"
     return "interrupted"
 
@@ -445,6 +445,35 @@ def cmd_visualize(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_make_pretrained(args: argparse.Namespace) -> int:
+    """Re-make the shipped pretrained TFVT from nothing, seeded (about an hour on 2 cores).
+
+    Generates A- and B-lobby expert datasets with the robot's self-memory (--episodes per
+    lobby for training, --test-episodes held out), behaviour-clones one TFVT on both (cpu
+    preset, D 512), exports it as float16 files with its validation thresholds, scores it on
+    the test episodes and in the user study beside the reactive policy and the expert, and
+    writes OUT/pretrained.md. --install copies the files into the package (policies/weights/)
+    and the report to docs/pretrained.md. Running it again reuses the finished steps.
+    """
+    from policies.experiments.make_pretrained import make_pretrained
+
+    for name in ("episodes", "test_episodes", "epochs"):
+        if getattr(args, name) < 1:
+            raise CliError(f"--{name.replace('_', '-')}: expected a positive integer, got "
+                           f"{getattr(args, name)}")
+    if args.online_episodes < 0:
+        raise CliError(f"--online-episodes: expected an integer >= 0, got "
+                       f"{args.online_episodes}")
+    make_pretrained(args.out, episodes=args.episodes, test_episodes=args.test_episodes,
+                    online_episodes=args.online_episodes, epochs=args.epochs, seed=args.seed,
+                    install=args.install, progress=not args.no_progress,
+                    command=_command_line(args))
+    print(f"written: {Path(args.out) / 'pretrained.md'}"
+          + (" (installed into policies/weights/ and docs/pretrained.md)" if args.install
+             else ""))
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """The main job end to end on a small default."""
     from policies.experiments.demo import run_demo
@@ -643,6 +672,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper-tokens", action="store_true",
                    help="the paper's observation (LobbyGreeting-v0): no self-memory of the "
                         "robot's own acts (default: v1, with it)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+    p = _command(sub, "make-pretrained", cmd_make_pretrained,
+                 "re-make the shipped pretrained TFVT from nothing (about an hour)")
+    p.add_argument("--out", default="pretrained_out", help="output directory (a rerun resumes)")
+    p.add_argument("--episodes", type=int, default=640, help="training episodes per lobby")
+    p.add_argument("--test-episodes", type=int, default=60, help="test episodes per lobby")
+    p.add_argument("--online-episodes", type=int, default=100,
+                   help="user-study episodes per lobby and policy")
+    p.add_argument("--epochs", type=int, default=20, help="BC epochs")
+    p.add_argument("--seed", type=int, default=0, help="seed of the training run")
+    p.add_argument("--install", action="store_true",
+                   help="copy the files into policies/weights/ and the report to docs/")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
     p = _command(sub, "visualize", cmd_visualize, "record a policy in the lobby to rerun (.rrd)")

@@ -187,6 +187,8 @@ def threshold_source(run: str | os.PathLike[str], scenario: str | None = None,
     """What :func:`validation_threshold` chooses ``scenario``'s threshold on, in words."""
     run = Path(run)
     manifest = read_manifest(run) if manifest is None else manifest
+    if "threshold_source" in manifest:  # a pretrained model's run: chosen before it shipped
+        return str(manifest["threshold_source"])
     return _validation_sets(run, manifest, scenario)[1]
 
 

@@ -1,0 +1,193 @@
+"""``lobby-sim make-pretrained`` (``make pretrained``): re-make the shipped TFVT from nothing.
+
+Seeded end to end: A- and B-lobby expert datasets with the robot's self-memory (env v1), one
+TFVT behaviour-cloned on both (cpu preset, D 512, :func:`policies.train.runs.train_run`'s
+defaults otherwise), exported as float16 files with thresholds chosen on its validation
+episodes (:func:`policies.train.pretrained.export_pretrained`), then scored offline on held-out
+test episodes of each lobby and in the simulated user study beside the reactive (wake-word)
+policy and the expert. ``--install`` copies the files into the package (``policies/weights/``)
+and the report to ``docs/pretrained.md``.
+
+Layout of ``OUT``::
+
+    data/<lobby>_train/, data/<lobby>_test/   the datasets (seeds in :data:`SEEDS`)
+    run/                                      the BC run
+    export/tfvt_cpu_v1.pt, .json              the pretrained files
+    online_<lobby>/                           the user study (evaluate-online's outputs)
+    pretrained.md                             the report
+    manifest.json                             what made them (written last)
+
+Resumable: a finished dataset, run or export is reused (an unfinished run continues).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from envs.dataset import generate
+from lobby_sim.atomic_write import save_json, save_text
+from policies.common.provenance import provenance
+from policies.eval.offline import evaluate_run
+from policies.eval.online import evaluate_online
+from policies.train.pretrained import (
+    WEIGHTS_DIR,
+    WEIGHTS_NAME,
+    export_pretrained,
+    pretrained_record,
+    pretrained_run,
+)
+from policies.train.runs import train_run
+
+LOBBIES = ("a_lobby", "b_lobby")
+
+SEEDS = {"a_lobby": {"train": 200_000, "test": 250_000, "online": 270_000},
+         "b_lobby": {"train": 300_000, "test": 350_000, "online": 370_000}}
+"""First episode seed of each split: disjoint from Table I's, the learning curve's and the
+demo's (0-170 000 and 90 000), so the demo's user study is held out from this model too."""
+
+EPISODES = 640
+"""Training episodes per lobby: with 20 epochs, about an hour on 2 cores in all (the learning
+curve had not levelled off at 320, docs/learning_curve.md)."""
+
+
+def _offline_row(res: dict[str, Any]) -> dict[str, Any]:
+    keep = ("precision", "recall", "ap", "ar", "f1")
+    return {"threshold": res["threshold"], "positives": res["positives"],
+            "trigger_only": {k: res["trigger_only"][k] for k in keep},
+            "actor_only": {k: res["actor_only"].get(k) for k in keep},
+            "event_busy": {k: res.get("event_busy", {}).get(k)
+                           for k in ("precision", "recall", "f1")},
+            "category_agreement": res.get("category_agreement")}
+
+
+def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
+                    test_episodes: int = 60, online_episodes: int = 100, epochs: int = 20,
+                    seed: int = 0, install: bool = False, progress: bool = True,
+                    command: str = "") -> dict[str, Any]:
+    """Make the pretrained TFVT in ``out`` (see the module docstring); returns its record."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    stamps: dict[str, float] = {}
+    data: dict[str, dict[str, Path]] = {}
+    for lob in LOBBIES:
+        data[lob] = {}
+        for split, n in (("train", episodes), ("test", test_episodes)):
+            d = out / "data" / f"{lob}_{split}"
+            t = time.perf_counter()
+            if not (d / "manifest.json").is_file():
+                generate(d, lob, n, SEEDS[lob][split], workers=2, resume=d.exists(),
+                         progress=progress, self_memory=True, command=command)
+            stamps[f"generate {lob} {split}"] = time.perf_counter() - t
+            data[lob][split] = d
+    run = out / "run"
+    t = time.perf_counter()
+    if not (run / "manifest.json").is_file():
+        train_run([data[lob]["train"] for lob in LOBBIES], run, epochs=epochs, seed=seed,
+                  progress=progress, resume=run.exists(), command=command)
+    stamps["train"] = time.perf_counter() - t
+    export = out / "export"
+    pt = export / f"{WEIGHTS_NAME}.pt"
+    if not pt.is_file() or pt.stat().st_mtime < (run / "best.pt").stat().st_mtime:
+        export_pretrained(run, export)
+    shipped = pretrained_run(pt)  # the exported (float16) model as a run: what users get
+    t = time.perf_counter()
+    offline = {lob: _offline_row(evaluate_run(shipped, data[lob]["test"], write=False,
+                                              progress=progress)) for lob in LOBBIES}
+    stamps["evaluate offline"] = time.perf_counter() - t
+    t = time.perf_counter()
+    online: dict[str, Any] = {}
+    tables: dict[str, str] = {}
+    for lob in LOBBIES:
+        results, tables[lob] = evaluate_online(
+            [str(shipped), "reactive", "expert"], lob, online_episodes, SEEDS[lob]["online"],
+            out_dir=out / f"online_{lob}", progress=progress, command=command)
+        online[lob] = {("TFVT (pretrained)" if k == shipped.name else k): v
+                       for k, v in results.items()}
+        tables[lob] = tables[lob].replace(f"| {shipped.name} |", "| TFVT (pretrained) |")
+    stamps["user study"] = time.perf_counter() - t
+    results = {"offline": offline, "online": online,
+               "seeds": {lob: {"test": [SEEDS[lob]["test"], SEEDS[lob]["test"] + test_episodes
+                                        - 1],
+                               "online": [SEEDS[lob]["online"],
+                                          SEEDS[lob]["online"] + online_episodes - 1]}
+                         for lob in LOBBIES},
+               "wall_seconds": time.perf_counter() - t0, "stage_seconds": stamps}
+    export_pretrained(run, export, extra={"results": results})  # same weights, with results
+    save_text(out / "pretrained.md", report(pretrained_record(pt), tables, command))
+    if install:
+        WEIGHTS_DIR.mkdir(exist_ok=True)
+        for suffix in (".pt", ".json"):
+            shutil.copyfile(pt.with_suffix(suffix), WEIGHTS_DIR / f"{WEIGHTS_NAME}{suffix}")
+        docs = WEIGHTS_DIR.parents[1] / "docs"
+        if docs.is_dir():
+            shutil.copyfile(out / "pretrained.md", docs / "pretrained.md")
+    save_json(out / "manifest.json", provenance(
+        "make-pretrained", command, episodes=episodes, test_episodes=test_episodes,
+        online_episodes=online_episodes, epochs=epochs, seed=seed, seeds=SEEDS,
+        installed=install, wall_seconds=time.perf_counter() - t0, stage_seconds=stamps))
+    return pretrained_record(pt)
+
+
+def _f(x: Any) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
+    """docs/pretrained.md: what the shipped model is, how it was made, how well it does."""
+    tr = record["training"]
+    res = record["results"]
+    n_train = {s["scenario"]: len(s["train_seeds"]) for s in tr["splits"]}
+    n_val = {s["scenario"]: len(s["val_seeds"]) for s in tr["splits"]}
+    lines = [
+        "# The pretrained TFVT (`policies/weights/tfvt_cpu_v1.pt`)", "",
+        f"Made by `{command or 'lobby-sim make-pretrained'}` ({tr['created']}, lobby-sim "
+        f"{tr['lobby_sim_version']}, torch {tr['torch_version']}), in "
+        f"{res['wall_seconds'] / 60:.0f} min on this machine's 2 CPU cores; `make pretrained` "
+        "re-makes it from nothing with the same seeds.", "",
+        f"- **Model**: TFVT, cpu preset (d {record['model_config']['d_model']}, "
+        f"{record['model_config']['n_blocks']} blocks), D 512 appearance features, N = "
+        f"{tr['history']} frames, the robot's self-memory in each token (`LobbyGreeting-v1`); "
+        f"{record['n_parameters'] / 1e6:.2f} M learned parameters stored as float16 "
+        "(the action table is the shipped library's).",
+        "- **Data**: expert episodes of 60 s; training / validation episodes per lobby: "
+        + ", ".join(f"{lob} {n_train.get(lob)} / {n_val.get(lob)}" for lob in LOBBIES)
+        + " (first seeds: " + ", ".join(f"{lob} {SEEDS[lob]['train']}" for lob in LOBBIES)
+        + ").",
+        f"- **Training**: behaviour cloning (eq. 8), {tr['bc_config']['epochs']} epochs, "
+        f"{tr['negatives_per_positive']:g} negatives per positive, {tr['processes']} "
+        f"processes; {tr['train_samples_per_epoch']} samples per epoch, "
+        f"{tr['wall_seconds'] / 60:.0f} min ({tr['samples_per_second']:.0f} samples/s); best "
+        f"epoch {tr['best_epoch']} by validation trigger AP ({tr['best_val_trigger_ap']:.3f}).",
+        "- **Operating point**: the trigger threshold H of each lobby is the max-F1 threshold on "
+        "that lobby's validation episodes, chosen for the float16 model: "
+        + ", ".join(f"{lob} {record['thresholds'][lob]:.3f}" for lob in LOBBIES) + ".", "",
+        "## Offline (held-out test episodes)", "",
+        "Per-step trigger-only and actor-only precision / recall / AP / AR / F1 as in Table I "
+        "(:mod:`policies.common.metrics`), at the validation threshold; event F1 counts one "
+        "greeting per expert trigger window, with the robot busy for its action's duration.", "",
+        "| lobby | test episodes (positives) | trigger P | R | AP | AR | F1 | actor F1 | "
+        "event F1 (busy) | category agreement |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for lob in LOBBIES:
+        o = res["offline"][lob]
+        t = o["trigger_only"]
+        s = res["seeds"][lob]["test"]
+        lines.append(f"| {lob} | {s[1] - s[0] + 1} ({o['positives']}) | {_f(t['precision'])} | "
+                     f"{_f(t['recall'])} | {_f(t['ap'])} | {_f(t['ar'])} | {_f(t['f1'])} | "
+                     f"{_f(o['actor_only']['f1'])} | {_f(o['event_busy']['f1'])} | "
+                     f"{_f(o['category_agreement'])} |")
+    lines += ["", "## Simulated user study (held-out seeds)", "",
+              "Each policy on the same seeded episodes; value [95% bootstrap interval]. Success: "
+              "receptive visitors the robot engaged; annoyance: responses that were annoyed; "
+              "false greeting: greetings of nobody receptive; latency: seconds from a visitor "
+              "becoming receptive to being greeted.", ""]
+    for lob in LOBBIES:
+        s = res["seeds"][lob]["online"]
+        lines += [f"### {lob} (seeds {s[0]}-{s[1]})", "", tables[lob], ""]
+    return "\n".join(lines)
