@@ -14,9 +14,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev]"
 	touch $(STAMP)
 
-# The tests also cover the optional extras (Ray on a local 2-CPU cluster, Minari export).
+# The tests also cover the optional extras (Ray on a local 2-CPU cluster, Minari export,
+# TensorBoard logs of finetune).
 $(EXTRAS): $(STAMP)
-	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,ray,minari]"
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,ray,minari,tensorboard]"
 	touch $(EXTRAS)
 
 demo: $(STAMP)

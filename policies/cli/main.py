@@ -297,10 +297,11 @@ def _check_bc_run(run: str) -> dict:
     """The manifest of a finished train-bc run folder, or a RunError naming what is missing."""
     import json
 
+    from policies.train.pretrained import resolve_run
     from policies.train.run_dir import check_complete
     from policies.train.run_manifest import RunError
 
-    path = check_complete(run)
+    path = check_complete(resolve_run(run))  # `pretrained`: the shipped model's run
     manifest = path / "manifest.json"
     if not manifest.is_file():
         raise RunError(f"--run {run}: no {manifest} (expected a finished train-bc run)")
@@ -351,7 +352,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
                  lr=args.lr, resume=args.resume, trigger_temperature=args.temperature,
                  action_sampling=args.action_sampling, trainable=args.trainable,
                  gamma=args.gamma, gae_lambda=args.gae_lambda, overwrite=args.overwrite,
-                 command=_command_line(args), ray=args.ray, envs_per_actor=args.envs_per_actor)
+                 command=_command_line(args), ray=args.ray, envs_per_actor=args.envs_per_actor,
+                 tensorboard=args.tensorboard)
     print(f"{args.out}: {m['steps']} steps in {m['wall_seconds']:.0f} s "
           f"({m['steps_per_second']:.1f} steps/s)")
     return 0
@@ -628,6 +630,8 @@ def build_parser() -> argparse.ArgumentParser:
     _run_folder_args(p, "continue the run in --out from its latest checkpoint")
     _ray_arg(p, "collect rollouts on Ray actors (the learner stays here)")
     p.add_argument("--envs-per-actor", type=int, default=1, help="envs each Ray actor steps")
+    p.add_argument("--tensorboard", action="store_true",
+                   help="also log to TensorBoard in OUT/tensorboard (the tensorboard extra)")
 
     p = _command(sub, "evaluate-online", cmd_evaluate_online,
                  "simulated user study of policies")

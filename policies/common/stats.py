@@ -44,3 +44,21 @@ def mean_ci(x: np.ndarray) -> tuple[float, float, float]:
     m = float(np.mean(x))
     half = 1.96 * float(np.std(x, ddof=1)) / np.sqrt(len(x)) if len(x) > 1 else float("nan")
     return m, m - half, m + half
+
+
+def bootstrap_mean_ci(x: np.ndarray, rng: np.random.Generator, n_boot: int = 2000
+                      ) -> tuple[float, float, float]:
+    """The mean with a percentile-bootstrap 95% interval (mean, low, high).
+
+    The interval's ends are means of resamples, so they stay within the values' range: a
+    latency's interval is never negative (a normal approximation's can be, with few or skewed
+    values). NaNs when ``x`` is empty; the ends are NaN for a single value (no spread known).
+    """
+    x = np.asarray(x, float)
+    if len(x) == 0:
+        return float("nan"), float("nan"), float("nan")
+    m = float(x.mean())
+    if len(x) == 1:
+        return m, float("nan"), float("nan")
+    boot = x[rng.integers(0, len(x), (n_boot, len(x)))].mean(1)
+    return m, float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))

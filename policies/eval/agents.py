@@ -4,19 +4,23 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 import envs  # noqa: F401
 from lobby_sim.reactive import ReactivePolicy
+from policies.train.pretrained import PRETRAINED, resolve_run
 
 Policy = Callable[[Any, dict], np.ndarray]
 """(env, info) -> env action."""
 
 
 BUILTIN = ("expert", "reactive", "random")
+"""Policies without a model; a run directory or ``pretrained`` (:data:`PRETRAINED`) has one."""
+
+NAMES = (*BUILTIN, PRETRAINED)
+"""Every policy name that is not a path."""
 
 
 INFERENCE_THREADS = 1
@@ -26,7 +30,9 @@ the other core is busy OpenMP's waiting makes a decision 20x slower (17 ms vs 40
 
 def make_policy(name: str, env, seed: int, threshold: float | None = None, device: str = "cpu"
                 ) -> tuple[Policy, Callable[[], None]]:
-    """A policy by name (expert, reactive, random) or run directory; plus its reset hook.
+    """A policy by name (expert, reactive, random, pretrained) or run directory; its reset hook.
+
+    ``pretrained`` is the TFVT shipped with the package (:mod:`policies.train.pretrained`).
 
     The hook starts an episode: ``reset_hook(episode_seed)`` also reseeds the policy's own
     randomness from that episode's seed, so an episode's actions depend on its seed only (not
@@ -62,7 +68,8 @@ def make_policy(name: str, env, seed: int, threshold: float | None = None, devic
 
         return (lambda e, info: pol.act(e.last_snapshot, e.last_frame.person_ids,
                                         e.last_frame.classes)), reactive_reset
-    model = load_run_model(name, device)
+    run = resolve_run(name)
+    model = load_run_model(run, device)
     import torch
 
     from policies.model.action_groups import action_groups
@@ -71,13 +78,13 @@ def make_policy(name: str, env, seed: int, threshold: float | None = None, devic
 
     # The categories are those of the library the run was trained with, and the env must act
     # with that same library: the model's action ids index it.
-    run_lib = run_library(name)
+    run_lib = run_library(run)
     if lib.sha256 != run_lib.sha256:
         raise RunError(f"{name}: the env's action library ({lib.version}, sha256 "
                        f"{lib.sha256[:12]}...) is not the run's ({run_lib.version}, sha256 "
                        f"{run_lib.sha256[:12]}...)")
     if threshold is None:
-        threshold = run_threshold(name, env.cfg.name)
+        threshold = run_threshold(run, env.cfg.name)
 
     torch.set_num_threads(INFERENCE_THREADS)
     groups = action_groups(run_lib)
@@ -106,7 +113,7 @@ def run_threshold(run: str | os.PathLike[str], scenario: str | None = None) -> f
     from policies.train.run_manifest import RunError, read_manifest
     from policies.train.validation import operating_threshold
 
-    run = check_complete(run, option="--policy")  # an unfinished run says so, first
+    run = check_complete(resolve_run(run), option="--policy")  # an unfinished run says so
     manifest = read_manifest(run)
     if manifest.get("kind") == "ppo":
         if manifest.get("trigger_threshold") is None:
@@ -126,7 +133,7 @@ def load_run_model(run: str | os.PathLike[str], device: str = "cpu"):
     from policies.train.run_dir import check_complete
     from policies.train.run_manifest import RunError
 
-    run = Path(run)
+    run = resolve_run(run)
     for name in ("tfvt_finetuned.pt", "best.pt"):
         if (run / name).is_file():
             check_complete(run, option="--policy")

@@ -27,6 +27,7 @@ from policies.common.metrics import (
     precision_recall_f1,
 )
 from policies.model.tfvt import TFVT
+from policies.train.pretrained import resolve_run
 from policies.train.run_dir import check_complete
 from policies.train.run_manifest import RunError, read_manifest, run_library
 from policies.train.validation import (
@@ -121,7 +122,7 @@ def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
 def evaluate_run(run: str | os.PathLike[str], data: str | os.PathLike[str],
                  write: bool = True, progress: bool = True) -> dict[str, Any]:
     """Evaluate a BC run on a test dataset; write ``RUN/eval_<data>.md`` and a PR curve PNG."""
-    run = check_complete(run)
+    run = check_complete(resolve_run(run))  # `pretrained`: the shipped model
     manifest = read_manifest(run)
     library = run_library(run, manifest)
     if not (run / "best.pt").is_file():

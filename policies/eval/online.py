@@ -11,8 +11,8 @@ Metrics per policy (paper §IV-C, simulated):
   first action addressed to them;
 * episode reward.
 
-Each comes with a 95% confidence interval: normal for the mean reward and latency, a seeded
-bootstrap over episodes for the rates.
+Each comes with a 95% confidence interval: normal for the mean reward, a seeded percentile
+bootstrap for the latency (over greetings: never below 0) and for the rates (over episodes).
 
 With an output folder, :func:`evaluate_online` writes ``online.md``, ``online.json``,
 ``online.png`` and, last, ``manifest.json`` (command, scenario, overrides, episode seeds,
@@ -33,8 +33,9 @@ import envs  # noqa: F401
 from lobby_sim.atomic_write import save_figure, save_json, save_text
 from lobby_sim.responses import is_receptive
 from policies.common.provenance import provenance
-from policies.common.stats import mean_ci, ratio_ci
+from policies.common.stats import bootstrap_mean_ci, mean_ci, ratio_ci
 from policies.eval.agents import BUILTIN, load_run_model, make_policy
+from policies.train.pretrained import resolve_run
 
 
 def _episode_env(policy_name: str, scenario: str, overrides: dict | None):
@@ -171,7 +172,7 @@ def summarise(episodes: list[dict[str, Any]], seed: int = 0) -> dict[str, tuple]
         "success": ratio_ci(col["engaged"], col["receptive"], rng),
         "annoyance": ratio_ci(col["annoyed"], col["responses"], rng),
         "false_greeting": ratio_ci(col["false_greetings"], col["greetings"], rng),
-        "latency": mean_ci(lat),
+        "latency": bootstrap_mean_ci(lat, rng),  # bounded below by 0, so no normal interval
         "reward": mean_ci(col["reward"]),
         "episodes": (len(episodes),) * 3,
         "receptive_visitors": (int(col["receptive"].sum()),) * 3,
@@ -185,6 +186,8 @@ def markdown_table(results: dict[str, dict[str, tuple]]) -> str:
         m, lo, hi = v
         if np.isnan(m):
             return "-"
+        if np.isnan(lo) or np.isnan(hi):  # a single value: no interval to show
+            return f"{100 * m:.0f}%" if pct else f"{m:.2f}"
         if pct:
             return f"{100 * m:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
         return f"{m:.2f} [{lo:.2f}, {hi:.2f}]"
@@ -231,18 +234,19 @@ def bar_chart(results: dict[str, dict[str, tuple]], path: str | os.PathLike[str]
 def evaluate_online(policies: list[str], scenario: str, episodes: int, seed: int,
                     out_dir: str | os.PathLike[str] | None = None,
                     overrides: dict | None = None, threshold: float | None = None,
-                    progress: bool = True, command: str = "", ray: str | None = None
-                    ) -> tuple[dict[str, dict[str, tuple]], str]:
+                    progress: bool = True, command: str = "", ray: str | None = None,
+                    workers: int = 1) -> tuple[dict[str, dict[str, tuple]], str]:
     """Run each policy on the same seeded episodes; write table, chart, raw results, manifest.
 
     ``threshold`` None lets each run act at its own operating point
     (:func:`policies.eval.agents.run_threshold`); ``command`` is recorded in the manifest.
     With ``ray`` (a Ray address, ``"local"`` to start a local cluster; :mod:`envs.executors`)
-    each (policy, episode) is one Ray task; the results are the same as without.
+    each (policy, episode) is one Ray task; the results are the same as without, and the same
+    with ``workers`` processes (each episode depends on its seed alone).
     """
     from envs.executors import make_executor
 
-    with make_executor(1, ray) as executor:
+    with make_executor(workers, ray) as executor:
         raw = run_many(policies, scenario, episodes, seed, overrides, threshold, progress,
                        executor)
     results = {}
@@ -259,7 +263,7 @@ def evaluate_online(policies: list[str], scenario: str, episodes: int, seed: int
             "online", command, scenario=scenario, overrides=dict(overrides or {}),
             episodes=episodes, seeds=list(range(seed, seed + episodes)),
             policies=[{"name": name, "run": None if name in BUILTIN else
-                       str(Path(name).resolve())} for name in policies],
+                       str(resolve_run(name).resolve())} for name in policies],
             threshold=threshold if threshold is not None else "each run's own",
             outputs=["online.md", "online.json", "online.png"]))
     return results, table

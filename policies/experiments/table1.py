@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -171,11 +172,20 @@ def _evaluation(run: Path, test: Path, progress: bool) -> dict[str, Any]:
     return evaluate_run(run, test, progress=progress)
 
 
+def stage_count(methods: list[str] | None = None, video: bool = True) -> int:
+    """How many times :func:`run_table1` calls its ``on_stage``: datasets, methods, video."""
+    return 2 * len(LOBBIES) + len(methods or METHODS) + int(video)
+
+
 def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
                progress: bool = True, methods: list[str] | None = None,
-               video: bool = True, command: str = "", ray: str | None = None
-               ) -> dict[str, Any]:
+               video: bool = True, command: str = "", ray: str | None = None,
+               on_stage: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Generate data, train every method, evaluate, and write ``OUT/table1.md``.
+
+    ``on_stage(name)``, if given, is called as each step starts (``generating a_lobby train``,
+    ``training and evaluating w/o v``, ...; :func:`stage_count` of them), for one overall
+    progress line; the steps then show no progress bars of their own.
 
     ``OUT/table1.json`` holds the numbers; ``OUT/manifest.json``, written last, what made them
     (command, scale, seed, methods, versions).
@@ -187,6 +197,12 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
     """
     from envs.executors import make_executor
 
+    def stage(name: str) -> None:
+        if on_stage is not None:
+            on_stage(name)
+
+    if on_stage is not None:
+        progress = False
     if scale not in SCALES:
         raise ValueError(f"--scale {scale!r}: expected one of {sorted(SCALES)}")
     sc = SCALES[scale]
@@ -202,6 +218,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
             for split, n, s0 in (("train", sc.train_episodes, TRAIN_SEED[lob]),
                                  ("test", sc.test_episodes, TEST_SEED[lob])):
                 d = out / "data" / f"{lob}_{split}"
+                stage(f"generating {lob} {split}")
                 t = time.perf_counter()
                 if not (d / "manifest.json").is_file():
                     generate(d, lob, n, s0, resume=d.exists(), overrides=over,
@@ -215,6 +232,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
     for method in methods or list(METHODS):
         spec = METHODS[method]
         run = out / "runs" / method.replace("/", "").replace(" ", "_").replace(".", "")
+        stage(f"training and evaluating {method}")
         t = time.perf_counter()
         if not (run / "manifest.json").is_file():
             # An interrupted run (INCOMPLETE, no manifest yet) continues from its last epoch.
@@ -234,6 +252,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
     if video:
         from policies.experiments.video_rows import video_baseline_rows
 
+        stage("training and evaluating the video baseline")
         t = time.perf_counter()
         vrows, vdetails = video_baseline_rows(out, data, sc, seed, progress)
         timings["video baseline"] = time.perf_counter() - t

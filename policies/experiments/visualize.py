@@ -18,6 +18,7 @@ from envs.wrappers import RerunRecorder
 from lobby_sim.atomic_write import save_json
 from policies.common.provenance import provenance
 from policies.eval.agents import BUILTIN, load_run_model, make_policy, run_threshold
+from policies.train.pretrained import resolve_run
 
 
 def visualize(scenario: str, policy: str, seconds: float, seed: int,
@@ -69,7 +70,7 @@ def visualize(scenario: str, policy: str, seconds: float, seed: int,
     env.close()
     manifest = save_json(manifest_path(out), provenance(
         "recording", command, scenario=scenario, overrides=overrides, policy=policy,
-        run=None if model is None else str(Path(policy).resolve()), threshold=threshold,
+        run=None if model is None else str(resolve_run(policy).resolve()), threshold=threshold,
         seconds=seconds, seed=seed, episode_seeds=seeds, steps=steps, greetings=greetings,
         recording=out.name))
     return {"path": str(out), "manifest": str(manifest), "steps": steps,

@@ -5,11 +5,12 @@
 unchanged, trained on the simulated responses (the env's reward) in ``SubprocVecEnv`` workers,
 optionally kept near the BC policy by a BC term (:class:`policies.train.ppo_callbacks.BCAnchor`).
 The run directory holds SB3 checkpoints (``--resume`` continues from the latest),
-``progress.csv`` (SB3's CSV logger), ``policy.zip`` (self-contained: ``PPO.load`` needs neither
-the BC run nor ``bc_init.pt``), the fine-tuned model as a plain TFVT checkpoint
-(``tfvt_finetuned.pt``) and a ``manifest.json`` (with the threshold the policy acts at and the
-action library, so the run is used without its BC run), written last (until then an
-``INCOMPLETE`` marker: :mod:`policies.train.run_dir`).
+``progress.csv`` (SB3's CSV logger; with ``tensorboard`` also TensorBoard event files in
+``tensorboard/``: ``tensorboard --logdir RUN/tensorboard``), ``policy.zip`` (self-contained:
+``PPO.load`` needs neither the BC run nor ``bc_init.pt``), the fine-tuned model as a plain
+TFVT checkpoint (``tfvt_finetuned.pt``) and a ``manifest.json`` (with the threshold the
+policy acts at and the action library, so the run is used without its BC run), written last
+(until then an ``INCOMPLETE`` marker: :mod:`policies.train.run_dir`).
 
 PPO collects whole rollouts of ``n_steps`` x ``n_envs`` steps, so the steps run are the asked
 ones rounded up to a whole number of rollouts: :func:`planned_steps`; a run that rounds says so
@@ -32,6 +33,7 @@ from lobby_sim.atomic_write import atomic_path, save_json
 from policies.model.action_groups import action_groups
 from policies.model.tfvt import TFVT
 from policies.train.ppo_callbacks import TqdmCallback
+from policies.train.pretrained import resolve_run
 from policies.train.run_dir import (
     check_complete,
     check_run_folder,
@@ -105,6 +107,19 @@ def make_vec(scenario: str, n_envs: int, seed: int, overrides: dict[str, Any],
                         vec_env_kwargs=kwargs, env_kwargs=env_kwargs)
 
 
+TENSORBOARD_DIR = "tensorboard"
+"""Folder of the run where ``tensorboard=True`` writes the event files."""
+
+
+def _check_tensorboard() -> None:
+    """Refuse ``--tensorboard`` in one line when the package is missing (SB3 would fail late)."""
+    import importlib.util
+
+    if importlib.util.find_spec("tensorboard") is None:
+        raise RunError("--tensorboard: needs the tensorboard package "
+                       "(pip install 'lobby-sim[tensorboard]')")
+
+
 def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: int,
              out: str | os.PathLike[str], seed: int = 0, overrides: dict | None = None,
              bc_coef: float = 0.5, n_steps: int = 256, batch_size: int = 64, n_epochs: int = 4,
@@ -113,7 +128,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
              command: str = "", trigger_temperature: float = 0.5,
              action_sampling: str = "category", trainable: str = "heads", gamma: float = 0.98,
              gae_lambda: float = 0.9, overwrite: bool = False, ray: str | None = None,
-             envs_per_actor: int = 1) -> dict[str, Any]:
+             envs_per_actor: int = 1, tensorboard: bool = False) -> dict[str, Any]:
     """PPO fine-tuning from a BC run; returns the manifest (see the module docstring).
 
     The policy acts at the BC run's operating point H (its max-F1 threshold on validation
@@ -128,13 +143,15 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     (:mod:`policies.train.ray_vec_env`); the learner stays in this process.
     """
     from stable_baselines3 import PPO
-    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.logger import Logger, make_output_format
     from stable_baselines3.common.utils import set_random_seed
 
     from policies.train.ppo_callbacks import BCAnchor, PhaseThreads
     from policies.train.ppo_policy import IndexedRolloutBuffer, TFVTActorCriticPolicy
 
-    bc_run, out = Path(bc_run), Path(out)
+    if tensorboard:
+        _check_tensorboard()
+    bc_run, out = resolve_run(bc_run), Path(out)  # `pretrained`: the shipped model
     best = bc_run / "best.pt"
     if not best.is_file():
         raise RunError(f"--run {bc_run}: expected a train-bc run directory (no best.pt)")
@@ -177,7 +194,11 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     # SB3 saves the policy kwargs the model was made with: without the checkpoint's path, so
     # that policy.zip and the checkpoints load wherever the run (or bc_init.pt) has gone.
     model.policy_kwargs.update(model.policy.portable_kwargs())
-    model.set_logger(configure(str(out), ["csv"]))
+    # SB3's CSV as before; TensorBoard's event files in their own folder (what --logdir takes).
+    formats = [make_output_format("csv", str(out))]
+    if tensorboard:
+        formats.append(make_output_format("tensorboard", str(out / TENSORBOARD_DIR)))
+    model.set_logger(Logger(str(out), formats))
     callbacks = CallbackList([
         PhaseThreads(),  # first: the BC term's steps at rollout end get the update's threads
         CheckpointCallback(max(checkpoint_every // n_envs, 1), str(ckpt_dir), name_prefix="ppo"),
@@ -216,6 +237,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
                 "trigger_temperature": trigger_temperature, "action_sampling": action_sampling,
                 "trainable": trainable, "gamma": gamma, "gae_lambda": gae_lambda},
         "trigger_threshold": threshold,
+        "tensorboard": TENSORBOARD_DIR if tensorboard else None,
         "wall_seconds": wall, "steps_per_second": (model.num_timesteps - done_before) / wall
         if wall > 0 else None, "lobby_sim_version": __version__,
         "torch_version": torch.__version__,

@@ -27,13 +27,12 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from lobby_sim.actions import EXPRESSIONS, MOTIONS, default_library
 from lobby_sim.atomic_write import save_json, save_torch
-from policies.model.tfvt import TFVT, TFVTConfig
 from policies.train.run_manifest import RunError, library_record, read_manifest
-from policies.train.validation import CACHE_FORMAT, validation_threshold
+
+# torch and the model are imported where they are used: `resolve_run` is called by code that
+# serves the model-free policies too (the online study's workers), which need no torch.
 
 PRETRAINED = "pretrained"
 """The name that stands for the shipped model wherever a run directory is accepted."""
@@ -71,14 +70,16 @@ def pretrained_record(path: str | os.PathLike[str] | None = None) -> dict[str, A
     return json.loads(weights_path(path).with_suffix(".json").read_text())
 
 
-def load_pretrained(map_location: str | torch.device = "cpu",
-                    path: str | os.PathLike[str] | None = None) -> TFVT:
+def load_pretrained(map_location: Any = "cpu", path: str | os.PathLike[str] | None = None
+                    ) -> Any:
     """The shipped pretrained TFVT (or the one at ``path``), float32, in eval mode.
 
     Raises:
         RunError: the files are missing, or the model was trained with another action library
             than the one shipped now (its action ids would index the wrong actions).
     """
+    import torch
+
     p = weights_path(path)
     record = pretrained_record(p)
     library = default_library()
@@ -93,8 +94,10 @@ def load_pretrained(map_location: str | torch.device = "cpu",
     return model.to(map_location).eval()
 
 
-def _model_from(config: dict[str, Any], weights: dict[str, torch.Tensor]) -> TFVT:
+def _model_from(config: dict[str, Any], weights: dict[str, Any]) -> Any:
     """A TFVT of ``config`` with the shipped library's action table and ``weights`` (float32)."""
+    from policies.model.tfvt import TFVT, TFVTConfig
+
     library = default_library()
     model = TFVT(TFVTConfig.from_dict(config), library.text_embeddings, library.expression_ids,
                  library.motion_ids, len(EXPRESSIONS), len(MOTIONS))
@@ -130,6 +133,9 @@ def export_pretrained(run: str | os.PathLike[str], dest: str | os.PathLike[str],
     Raises:
         RunError: ``run`` is no finished BC run, or its validation data cannot be found.
     """
+    from policies.model.tfvt import TFVT
+    from policies.train.validation import validation_threshold
+
     run = Path(run)
     manifest = read_manifest(run)
     if manifest.get("kind") != "bc":
@@ -182,6 +188,8 @@ def pretrained_run(path: str | os.PathLike[str] | None = None) -> Path:
     validation data is needed. Made in a temporary folder and renamed, so processes that
     make it at once do not see a half-made one.
     """
+    from policies.train.validation import CACHE_FORMAT
+
     p = weights_path(path)
     record = pretrained_record(p)
     digest = hashlib.sha256(p.read_bytes()).hexdigest()[:16]

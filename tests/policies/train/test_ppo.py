@@ -307,3 +307,27 @@ def test_policy_zip_loads_after_the_bc_run_and_the_run_moved(tiny_bc_run, tmp_pa
     again = PPO.load(moved / "policy.zip", env=vec, device="cpu")
     np.testing.assert_array_equal(again.predict(obs, deterministic=True)[0], want)
     vec.close()
+
+
+def test_finetune_logs_to_tensorboard_as_well_as_csv(tiny_bc_run, tmp_path):
+    import csv
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from policies.train.finetune import finetune
+
+    out = tmp_path / "ft_tb"
+    m = finetune(tiny_bc_run, "a_lobby", 64, 1, out, overrides=SMALL, n_steps=32, batch_size=32,
+                 checkpoint_every=64, progress=False, tensorboard=True)
+    assert m["tensorboard"] == "tensorboard"
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    with open(out / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    # The same keys reach both loggers, once per update (two rollouts of 32 steps).
+    assert {"train/value_loss", "train/approx_kl", "train/explained_variance"} <= tags
+    assert tags <= set(rows[0])  # nothing TensorBoard has that the CSV lacks
+    steps = [e.step for e in events.Scalars("train/value_loss")]
+    assert steps == [int(r["time/total_timesteps"]) for r in rows
+                     if r.get("train/value_loss", "") != ""]
