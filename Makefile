@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 EXTRAS := $(VENV)/.installed-extras
 
-.PHONY: demo test test-slow lint bench clean
+.PHONY: demo picture test test-slow lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -21,6 +21,11 @@ $(EXTRAS): $(STAMP)
 
 demo: $(STAMP)
 	PYTHONHASHSEED=0 $(VENV)/bin/lobby-sim demo --out demo_out
+
+# The README's picture, docs/lobby.png: the demo's lobby.png (the same world, seed and size).
+picture: $(STAMP)
+	PYTHONHASHSEED=0 $(PY) -c "from policies.experiments.demo import save_lobby_picture; \
+	save_lobby_picture('docs/lobby.png')"
 
 test: $(EXTRAS)
 	PYTHONHASHSEED=0 $(PY) -m pytest -q

@@ -1,6 +1,8 @@
 """Log a lobby episode to rerun (https://rerun.io) on one ``sim_time`` timeline.
 
-The world from above, the camera's tokens, the model's outputs, rewards, actions and responses.
+The world from above, the camera's tokens, the model's outputs, rewards, actions and responses,
+and a blueprint (:func:`lobby_blueprint`) so the viewer opens on the lobby, the camera and the
+model's curves side by side.
 
 :class:`RerunLogger` reads :class:`~lobby_sim.snapshot.WorldSnapshot` objects (and optional token
 frames, model outputs, actions, responses and rewards) handed to it; it never touches the world,
@@ -27,11 +29,19 @@ so recording is a callback or a wrapper around ``step()``, never part of it. Ent
 ``log/responses``         TextLog         pedestrian responses (WARN for "annoyed")
 ========================  ==============  ==================================================
 
-World entities are in metres (x right, y up as in the lobby); flip the 2D view's y axis in the
-viewer if you want the top-down picture of :func:`~lobby_sim.viz.topdown.render_topdown`.
+World entities are in metres in the *picture frame* of the lobby: x to the right as in the lobby,
+y downward from the far wall, ``y_logged = lobby.depth - y`` (:func:`to_view`). rerun's 2D view
+draws y downward (as image rows go), so it shows the lobby the way
+:func:`~lobby_sim.viz.topdown.render_topdown` paints it (the far wall, y = depth, on top) rather
+than mirrored top to bottom. Angles are mirrored with it: a head direction logged as a segment
+is the world's direction with its y component negated.
+
+The blueprint (:func:`lobby_blueprint`, sent unless ``blueprint=False``) is stored in the
+``.rrd`` file as a blueprint store beside the recording: the lobby view on ``world``, the camera
+view on ``camera``, time series on ``model`` and ``rewards``, a text log on ``log``.
 
 rerun is imported lazily, inside functions, so ``lobby_sim`` works without it. Reading back
-(:func:`read_recording`, :func:`recorded_entities`) needs no viewer.
+(:func:`read_recording`, :func:`recorded_entities`, :func:`recorded_views`) needs no viewer.
 """
 
 from __future__ import annotations
@@ -61,6 +71,9 @@ _MISSING = "rerun-sdk is not installed: pip install rerun-sdk"
 TRAIL_SECONDS = 8.0
 """Default length of the logged trails [s]."""
 
+VIEW_MARGIN = 1.0
+"""Floor around the lobby the blueprint's lobby view shows beyond the walls [m] (doorways)."""
+
 _HEAD_LENGTH = 0.5  # head-direction segment length [m]
 _OBJECT_RADIUS = 0.09  # drawn radius of a carried object [m]
 _RING_POINTS = 25
@@ -85,6 +98,60 @@ def _circle(center: np.ndarray, radius: float, n: int = _RING_POINTS) -> np.ndar
 def _rect(x1: float, y1: float, x2: float, y2: float) -> np.ndarray:
     """(5, 2) closed polyline of an axis-aligned rectangle."""
     return np.array([(x1, y1), (x2, y1), (x2, y2), (x1, y2), (x1, y1)], np.float64)
+
+
+def to_view(xy: Any, depth: float) -> np.ndarray:
+    """World points (..., 2) [m] (y up) -> the logged picture frame (..., 2) [m] (y down).
+
+    Args:
+        xy: points in lobby coordinates [m], x right, y up from the near wall.
+        depth: the lobby's extent along y [m].
+
+    Returns:
+        float64 array of the same shape: x unchanged, y replaced by ``depth - y``.
+    """
+    out = np.array(xy, np.float64)
+    out[..., 1] = depth - out[..., 1]
+    return out
+
+
+def lobby_blueprint(cfg: ScenarioConfig) -> Any:
+    """The viewer's layout: the lobby from above, the camera view and the model's curves.
+
+    Left, ``world`` (a 2D view fitted to the lobby plus :data:`VIEW_MARGIN`); right, top to
+    bottom: ``camera`` (the camera image with the token boxes, fitted to the sensor's canvas),
+    the curves under ``model`` (trigger probability and threshold, y from 0 to 1) with those of
+    ``rewards`` in a second tab, and the ``log`` of actions and responses.
+
+    Args:
+        cfg: the scenario (lobby extent, camera canvas size).
+
+    Returns:
+        a ``rerun.blueprint.Blueprint``.
+    """
+    _rerun()
+    import rerun.blueprint as rrb
+
+    lob, m = cfg.lobby, VIEW_MARGIN
+    w, h = float(cfg.sensor.image_width), float(cfg.sensor.image_height)
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(name="lobby from above", origin="/world",
+                              visual_bounds=rrb.VisualBounds2D(x_range=[-m, lob.width + m],
+                                                               y_range=[-m, lob.depth + m])),
+            rrb.Vertical(
+                rrb.Spatial2DView(name="camera and tokens", origin="/camera",
+                                  visual_bounds=rrb.VisualBounds2D(x_range=[0.0, w],
+                                                                   y_range=[0.0, h])),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(name="model", origin="/model",
+                                       axis_y=rrb.ScalarAxis(range=(0.0, 1.0))),
+                    rrb.TimeSeriesView(name="rewards", origin="/rewards"),
+                    active_tab=0),
+                rrb.TextLogView(name="actions and responses", origin="/log"),
+                row_shares=[3.0, 3.0, 2.0]),
+            column_shares=[3.0, 2.0]),
+        collapse_panels=False)
 
 
 def format_action(action: Mapping[str, Any]) -> str:
@@ -120,6 +187,8 @@ class RerunLogger:
         camera_image_size: (width, height) [px] at which ``camera/image`` is painted (then
             scaled up to the sensor's canvas so the token boxes overlay it); ``None`` logs no
             image.
+        blueprint: send :func:`lobby_blueprint` with the recording (into the ``.rrd`` file as
+            its blueprint store, and to a spawned viewer), so the viewer opens on that layout.
 
     With neither ``path`` nor ``spawn`` the recording is kept in memory (:attr:`memory`), e.g.
     for tests: ``logger.memory.drain_as_bytes()``.
@@ -137,6 +206,7 @@ class RerunLogger:
         recording_id: str | None = None,
         trail_seconds: float = TRAIL_SECONDS,
         camera_image_size: tuple[int, int] | None = (320, 180),
+        blueprint: bool = True,
     ) -> None:
         rr = _rerun()
         self._rr = rr
@@ -158,6 +228,10 @@ class RerunLogger:
             self.rec.save(self._partial)
         else:
             self.memory = self.rec.memory_recording()
+        if blueprint:
+            # Sent, not only a sink's default: it goes to every sink set above (the file's
+            # blueprint store included) and is active when the viewer opens.
+            self.rec.send_blueprint(lobby_blueprint(cfg), make_active=True, make_default=True)
         self._trails: dict[int, deque[tuple[float, float, float]]] = {}
         self._camera: Any = None
         self._camera_failed = False
@@ -178,9 +252,11 @@ class RerunLogger:
         rr, rec = self._rr, self.rec
         cfg = self.cfg if cfg is None else cfg
         lob = cfg.lobby
+        self._depth = float(lob.depth)  # of the lobby on show: what every later step flips by
+        d = self._depth
         walls = Obstacles(lob, cfg.robot.position, cfg.robot.radius).wall_segments
-        rec.log("world/walls", rr.LineStrips2D([[a, b] for a, b in walls], radii=0.06,
-                                               colors=(45, 45, 50)), static=True)
+        rec.log("world/walls", rr.LineStrips2D([to_view([a, b], d) for a, b in walls],
+                                               radii=0.06, colors=(45, 45, 50)), static=True)
         strips, colours, labels = [], [], []
         for o in lob.obstacles:
             if o.shape == "circle":
@@ -192,15 +268,16 @@ class RerunLogger:
             colours.append(OBSTACLE_COLOURS.get(o.kind, (140, 140, 140)))
             labels.append(o.name)
         if strips:
-            rec.log("world/obstacles", rr.LineStrips2D(strips, radii=0.04, colors=colours,
+            rec.log("world/obstacles", rr.LineStrips2D([to_view(x, d) for x in strips],
+                                                       radii=0.04, colors=colours,
                                                        labels=labels), static=True)
         if lob.points_of_interest:
             rec.log("world/poi", rr.Points2D(
-                np.array([p.position for p in lob.points_of_interest], np.float64),
+                to_view([p.position for p in lob.points_of_interest], d),
                 radii=0.15, colors=(0, 120, 125),
                 labels=[p.name for p in lob.points_of_interest]), static=True)
         rec.log("world/waiting_area", rr.LineStrips2D(
-            [_rect(*lob.waiting_area)], radii=0.03, colors=(150, 120, 185),
+            [to_view(_rect(*lob.waiting_area), d)], radii=0.03, colors=(150, 120, 185),
             labels=["waiting area"]), static=True)
 
     # ----------------------------------------------------------------------------------------
@@ -255,17 +332,20 @@ class RerunLogger:
             rec.log("log/responses", rr.TextLog(f"ped {int(ped_id)}: {kind}", level=level))
 
     def _log_world(self, snap: WorldSnapshot) -> None:
-        rr, rec, cfg = self._rr, self.rec, self.cfg
+        # Geometry is built in world coordinates and flipped (to_view) only when logged.
+        rr, rec, cfg, d = self._rr, self.rec, self.cfg, self._depth
         pos = np.asarray(snap.positions, np.float64).reshape(-1, 2)
         ids = [int(i) for i in snap.ped_ids]
         colours = [INTENTION_COLOURS.get(str(k), UNKNOWN_INTENTION_COLOUR)
                    for k in snap.intentions]
         rec.log("world/pedestrians", rr.Points2D(
-            pos, radii=np.full(len(ids), cfg.pedestrians.radius, np.float32), colors=colours,
+            to_view(pos, d), radii=np.full(len(ids), cfg.pedestrians.radius, np.float32),
+            colors=colours,
             labels=[f"{i}:{k}" for i, k in zip(ids, snap.intentions, strict=True)]))
         head = np.stack([np.cos(snap.head_yaw), np.sin(snap.head_yaw)], axis=1).reshape(-1, 2)
         rec.log("world/pedestrians/heads", rr.LineStrips2D(
-            [np.stack([p, p + _HEAD_LENGTH * h]) for p, h in zip(pos, head, strict=True)],
+            [to_view(np.stack([p, p + _HEAD_LENGTH * h]), d)
+             for p, h in zip(pos, head, strict=True)],
             radii=0.03, colors=colours))
 
         # Trails: kept here (the world keeps no history); people who left are dropped.
@@ -283,7 +363,7 @@ class RerunLogger:
             while trail and trail[0][0] < now - self.trail_seconds:
                 trail.popleft()
             if len(trail) >= 2:
-                strips.append(np.array([(x, y) for _, x, y in trail], np.float64))
+                strips.append(to_view([(x, y) for _, x, y in trail], d))
                 trail_colours.append(c)
         rec.log("world/trails", rr.LineStrips2D(strips, radii=0.02, colors=trail_colours))
 
@@ -292,21 +372,22 @@ class RerunLogger:
         keep = np.isin(owners, np.asarray(ids, np.int64)) if owners.size else owners.astype(bool)
         cls = np.asarray(snap.obj_class)[keep]
         rec.log("world/objects", rr.Points2D(
-            np.asarray(snap.obj_positions, np.float64).reshape(-1, 2)[keep],
+            to_view(np.asarray(snap.obj_positions, np.float64).reshape(-1, 2)[keep], d),
             radii=_OBJECT_RADIUS, colors=[CLASS_COLOURS.get(int(c), (90, 90, 90)) for c in cls],
             labels=[CLASS_NAMES[int(c)] if 0 <= int(c) < len(CLASS_NAMES) else str(int(c))
                     for c in cls]))
 
         robot = np.asarray(snap.robot_position, np.float64)
         busy = "busy" if snap.robot_busy else "idle"
-        rec.log("world/robot", rr.Points2D(robot[None, :], radii=cfg.robot.radius,
+        rec.log("world/robot", rr.Points2D(to_view(robot[None, :], d), radii=cfg.robot.radius,
                                            colors=(40, 50, 70), labels=[f"robot ({busy})"]))
         cone = fov_polygon(robot, float(snap.robot_head_yaw), math.radians(cfg.sensor.hfov_deg),
                            cfg.sensor.max_range)
-        rec.log("world/robot/fov", rr.LineStrips2D([cone], radii=0.02, colors=(230, 180, 30)))
+        rec.log("world/robot/fov", rr.LineStrips2D([to_view(cone, d)], radii=0.02,
+                                                   colors=(230, 180, 30)))
 
         rows = {pid: i for i, pid in enumerate(ids)}
-        rings = [_circle(pos[rows[int(t)]], cfg.pedestrians.radius + 0.2)
+        rings = [to_view(_circle(pos[rows[int(t)]], cfg.pedestrians.radius + 0.2), d)
                  for t in snap.robot_targets if int(t) in rows]
         rec.log("world/targets", rr.LineStrips2D(rings, radii=0.04, colors=(230, 20, 120)))
 
@@ -437,3 +518,49 @@ def recorded_entities(path: str | os.PathLike[str]) -> set[str]:
     from rerun.chunk import RrdReader
 
     return {str(p) for p in RrdReader(os.fspath(path)).store().schema().entity_paths()}
+
+
+def recorded_views(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """The views of the blueprint stored in an ``.rrd`` file (none if it holds no blueprint).
+
+    Args:
+        path: a recording written by :class:`RerunLogger` (closed).
+
+    Returns:
+        one dict per view: ``kind`` (rerun's view class, e.g. ``"2D"``, ``"TimeSeries"``,
+        ``"TextLog"``), ``name``, ``origin`` (e.g. ``"/world"``), ``application_id`` (of the
+        blueprint store) and ``bounds`` (``{"x_range": [lo, hi], "y_range": [lo, hi]}`` of a 2D
+        view's visual bounds, or None); sorted by origin, then name.
+    """
+    _rerun()
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(os.fspath(path))
+    views: dict[str, dict[str, Any]] = {}
+    for entry in reader.blueprints():
+        for chunk in reader.stream(store=entry):
+            batch = chunk.to_record_batch()
+            path_s = str(chunk.entity_path)
+            parts = path_s.strip("/").split("/")
+            if len(parts) < 2 or parts[0] != "view":
+                continue
+            view = views.setdefault(parts[1], {"application_id": entry.application_id,
+                                               "bounds": None})
+            # log_time is left out: pyarrow cannot turn its nanoseconds into Python datetimes.
+            cols = {n: batch.column(n).to_pylist() for n in batch.schema.names
+                    if n.split(":")[0] in ("ViewBlueprint", "VisualBounds2D")}
+            if len(parts) == 2:
+                for key, col in (("kind", "ViewBlueprint:class_identifier"),
+                                 ("name", "ViewBlueprint:display_name"),
+                                 ("origin", "ViewBlueprint:space_origin")):
+                    if _newest(cols, col) is not None:
+                        view[key] = _newest(cols, col)
+            elif parts[2] == "VisualBounds2D":
+                view["bounds"] = _newest(cols, "VisualBounds2D:range")
+    return sorted(views.values(), key=lambda v: (str(v.get("origin")), str(v.get("name"))))
+
+
+def _newest(cols: Mapping[str, list[Any]], name: str) -> Any:
+    """The newest value of a mono-component column (rows are one-element lists), or None."""
+    vals = [v for v in cols.get(name, []) if v]
+    return vals[-1][0] if vals else None

@@ -3,7 +3,8 @@
 :func:`render_topdown` paints one :class:`~lobby_sim.snapshot.WorldSnapshot` as seen from above:
 floor, outer walls with their portal gaps, obstacles, the waiting area, points of interest, the
 robot with its head direction and field-of-view cone, pedestrians coloured by intention with head
-ticks, carried objects, optional trails, and rings around addressed people.
+ticks, carried objects, optional trails, rings around addressed people, and a legend naming
+the colours (drawn with the small bitmap font of :mod:`lobby_sim.viz.bitmap_font`).
 
 Everything is drawn with a few mask helpers (filled discs, polygons, thick segments) that only
 touch the pixels in each shape's bounding box, so a frame costs a few milliseconds. The function
@@ -18,6 +19,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -25,6 +27,7 @@ from lobby_sim.atomic_write import atomic_path
 from lobby_sim.config import ScenarioConfig
 from lobby_sim.pedestrians import Obstacles
 from lobby_sim.snapshot import WorldSnapshot
+from lobby_sim.viz.bitmap_font import GLYPH_H, X_HEIGHT_CENTRE, text_mask, text_width
 
 Colour = tuple[int, int, int]
 
@@ -73,6 +76,10 @@ _FOV = (255, 210, 60)
 _TARGET_RING = (230, 20, 120)
 _OUTLINE = (25, 25, 25)
 
+_LEGEND_FILL = (252, 252, 250)
+_LEGEND_EDGE = (175, 175, 175)
+_TEXT = (25, 25, 25)
+
 _MARGIN_PX = 8  # blank border around the lobby, so the walls are not cut at the image edge
 _FOV_ALPHA = 0.22
 _TRAIL_ALPHA = 0.55
@@ -84,6 +91,11 @@ _HEAD_TICK = 1.7  # head tick length in body radii
 # Raster helpers: every shape is a boolean mask over the pixel centres of its bounding box.
 
 
+def _fit_scale(area_w: int, area_h: int, lobby_w: float, lobby_d: float) -> float:
+    """Pixels per metre that fit the lobby into an area of (area_w, area_h) px with margins."""
+    return min(max(area_w - 2 * _MARGIN_PX, 1) / lobby_w, max(area_h - 2 * _MARGIN_PX, 1) / lobby_d)
+
+
 class _Raster:
     """A float RGB image with a metre-to-pixel transform (x right, y up) for one lobby.
 
@@ -92,18 +104,20 @@ class _Raster:
         height: image height [px].
         lobby_w: lobby extent along x [m].
         lobby_d: lobby extent along y [m].
+        area: (width, height) [px] of the image's top-left part the lobby is fitted into
+            (default the whole image; the legend takes the rest).
     """
 
-    def __init__(self, width: int, height: int, lobby_w: float, lobby_d: float) -> None:
+    def __init__(self, width: int, height: int, lobby_w: float, lobby_d: float,
+                 area: tuple[int, int] | None = None) -> None:
         self.w, self.h = int(width), int(height)
         self.img = np.empty((self.h, self.w, 3), np.float32)
         self.img[:] = _BACKGROUND
-        avail_w = max(self.w - 2 * _MARGIN_PX, 1)
-        avail_h = max(self.h - 2 * _MARGIN_PX, 1)
-        self.scale = min(avail_w / lobby_w, avail_h / lobby_d)  # [px / m]
-        # Centred, so a lobby whose aspect differs from the image gets equal side borders.
-        self.ox = 0.5 * (self.w - lobby_w * self.scale)
-        self.oy = 0.5 * (self.h - lobby_d * self.scale)
+        area_w, area_h = (self.w, self.h) if area is None else (int(area[0]), int(area[1]))
+        self.scale = _fit_scale(area_w, area_h, lobby_w, lobby_d)  # [px / m]
+        # Centred, so a lobby whose aspect differs from its area gets equal side borders.
+        self.ox = 0.5 * (area_w - lobby_w * self.scale)
+        self.oy = 0.5 * (area_h - lobby_d * self.scale)
         self.depth = lobby_d
 
     def px(self, xy: np.ndarray) -> np.ndarray:
@@ -280,6 +294,128 @@ class _Raster:
 
 
 # --------------------------------------------------------------------------------------------
+# Legend: a box beside or below the lobby naming what each colour means.
+
+_LEGEND_MAX_SHARE = 1.0 / 3.0  # the legend never takes more of the image's width or height
+
+
+def legend_items() -> list[tuple[str, str, Colour]]:
+    """What the legend names, in order: ``(label, icon, colour)``.
+
+    One entry per intention of :data:`INTENTION_COLOURS` (icon ``"person"``: an outlined disc
+    as the people are drawn), then the robot, its field of view and the ring round the people
+    it addresses.
+    """
+    items = [(name, "person", colour) for name, colour in INTENTION_COLOURS.items()]
+    return items + [("robot", "robot", _ROBOT), ("field of view", "fov", _FOV),
+                    ("addressed", "ring", _TARGET_RING)]
+
+
+@dataclass(frozen=True)
+class _LegendLayout:
+    """Where the legend goes in an image (all in pixels).
+
+    Attributes:
+        area: (width, height) of the image's top-left part left to the lobby.
+        box: (col0, row0, col1, row1) of the legend box, ends exclusive.
+        places: (col, row) of the top-left corner of each item's icon, as :func:`legend_items`.
+        font: integer font scale.
+    """
+
+    area: tuple[int, int]
+    box: tuple[int, int, int, int]
+    places: tuple[tuple[int, int], ...]
+    font: int
+
+
+def _legend_layout(width: int, height: int, lobby_w: float,
+                   lobby_d: float) -> _LegendLayout | None:
+    """Place the legend: a strip below the lobby or a column right of it.
+
+    Whichever leaves the lobby drawn larger (the strip on a tie); None when neither fits in a
+    third of the image.
+
+    Args:
+        width: image width [px].
+        height: image height [px].
+        lobby_w: lobby extent along x [m].
+        lobby_d: lobby extent along y [m].
+    """
+    fs = max(1, min(width // 640, height // 480))  # text stays legible on big pictures
+    icon, gap, sep, pad = GLYPH_H * fs, 3 * fs, 10 * fs, 4 * fs
+    row_h = icon + 3 * fs
+    labels = [label for label, _, _ in legend_items()]
+    widths = [icon + gap + text_width(label, fs) for label in labels]
+
+    def flow(max_w: int) -> list[list[int]]:
+        rows: list[list[int]] = [[]]
+        used = 0
+        for i, w_i in enumerate(widths):
+            if rows[-1] and used + sep + w_i > max_w:
+                rows.append([])
+                used = 0
+            used += (sep if rows[-1] else 0) + w_i
+            rows[-1].append(i)
+        return rows
+
+    def box_size(rows: list[list[int]]) -> tuple[int, int]:
+        bw = max(sum(widths[i] for i in r) + sep * (len(r) - 1) for r in rows) + 2 * pad
+        return bw, 2 * pad + (len(rows) - 1) * row_h + icon
+
+    options = []
+    strip_rows = flow(width - 2 * _MARGIN_PX - 2 * pad)
+    bw, bh = box_size(strip_rows)
+    if bw <= width - 2 * _MARGIN_PX and bh + _MARGIN_PX <= _LEGEND_MAX_SHARE * height:
+        area = (width, height - bh - _MARGIN_PX)  # the lobby's own bottom margin is above
+        options.append((area, (width - bw) // 2, area[1], strip_rows))
+    column_rows = [[i] for i in range(len(widths))]
+    bw, bh = box_size(column_rows)
+    if bw + _MARGIN_PX <= _LEGEND_MAX_SHARE * width and bh <= height - 2 * _MARGIN_PX:
+        area = (width - bw - _MARGIN_PX, height)
+        options.append((area, area[0], (height - bh) // 2, column_rows))
+    if not options:
+        return None
+    # max keeps the first of equals: the strip.
+    area, c0, r0, rows = max(options, key=lambda o: _fit_scale(*o[0], lobby_w, lobby_d))
+    bw, bh = box_size(rows)
+    places: dict[int, tuple[int, int]] = {}
+    for k, row in enumerate(rows):
+        u = c0 + pad
+        for i in row:
+            places[i] = (u, r0 + pad + k * row_h)
+            u += widths[i] + sep
+    return _LegendLayout(area=area, box=(c0, r0, c0 + bw, r0 + bh),
+                         places=tuple(places[i] for i in range(len(widths))), font=fs)
+
+
+def _draw_legend(ras: _Raster, lay: _LegendLayout) -> None:
+    """Paint the legend box, each item's icon and its label."""
+    c0, r0, c1, r1 = lay.box
+    ras.img[r0:r1, c0:c1] = _LEGEND_FILL
+    edge = np.asarray(_LEGEND_EDGE, np.float32)
+    ras.img[r0, c0:c1] = ras.img[r1 - 1, c0:c1] = edge
+    ras.img[r0:r1, c0] = ras.img[r0:r1, c1 - 1] = edge
+    fs = lay.font
+    icon = GLYPH_H * fs
+    for (label, kind, colour), (u, v) in zip(legend_items(), lay.places, strict=True):
+        centre = np.array([u + 0.5 * icon, v + X_HEIGHT_CENTRE * fs])
+        r = 0.5 * icon
+        if kind in ("person", "robot"):
+            ras.disc(centre, r, _OUTLINE)  # the 1 px outline the people and the robot have
+            ras.disc(centre, r - fs, colour)
+        elif kind == "fov":
+            # The cone is a translucent tint over the floor: show that mix, not the pure yellow.
+            ras.rect((u, v), (u + icon, v + icon), _FLOOR)
+            ras.rect((u, v), (u + icon, v + icon), colour, _FOV_ALPHA)
+        else:
+            ras.ring(centre, r - fs, 2.0 * fs, colour)
+        mask = text_mask(label, fs)
+        tu = u + icon + 3 * fs
+        ras._paint((slice(v, v + mask.shape[0]), slice(tu, tu + mask.shape[1])), mask, _TEXT,
+                   1.0)
+
+
+# --------------------------------------------------------------------------------------------
 # Public
 
 
@@ -312,8 +448,9 @@ def render_topdown(
     size: tuple[int, int] = (480, 360),
     trails: Mapping[int, np.ndarray] | None = None,
     targets: Iterable[int] = (),
+    legend: bool = True,
 ) -> np.ndarray:
-    """Paint the lobby from above.
+    """Paint the lobby from above, x to the right and y up (the lobby's far wall on top).
 
     Args:
         cfg: the scenario (lobby geometry, robot radius, pedestrian radius, camera FOV/range).
@@ -323,6 +460,10 @@ def render_topdown(
             person's intention colour (oldest first).
         targets: pedestrian ids to ring (e.g. a policy's chosen targets); the people the robot's
             current action addresses (``snap.robot_targets``) are ringed as well.
+        legend: add a box naming each intention's colour, the robot, its field of view and the
+            target ring (:func:`legend_items`): below the lobby or right of it, whichever
+            leaves the lobby larger (the lobby shrinks to make room; the image keeps ``size``).
+            It is left out when it would take more than a third of the image.
 
     Returns:
         (height, width, 3) uint8 RGB image.
@@ -331,7 +472,9 @@ def render_topdown(
     if width < 8 or height < 8:
         raise ValueError(f"size: expected at least (8, 8) pixels, got {tuple(size)!r}")
     lob = cfg.lobby
-    ras = _Raster(width, height, lob.width, lob.depth)
+    layout = _legend_layout(width, height, lob.width, lob.depth) if legend else None
+    ras = _Raster(width, height, lob.width, lob.depth,
+                  area=None if layout is None else layout.area)
     s = ras.scale
     px = ras.px
 
@@ -424,6 +567,9 @@ def render_topdown(
             ras.ring(px(snap.positions[i]), r_ped + max(3.0, 0.15 * s), max(2.0, 0.06 * s),
                      _TARGET_RING)
 
+    # Last, so someone stepping out through a portal next to it never covers it.
+    if layout is not None:
+        _draw_legend(ras, layout)
     return ras.to_uint8()
 
 

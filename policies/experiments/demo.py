@@ -29,14 +29,38 @@ RECORD_SECONDS = {"micro": 5.0, "tiny": 45.0, "small": 60.0}
 ONLINE_SEED = 90_000
 """First seed of the user study's episodes and the seed of the recording (held out)."""
 
+PICTURE = {"env": "LobbyGreeting-v1", "overrides": {"arrivals.rate_per_minute": 12.0},
+           "seed": 3, "expert_steps": 40, "size": (640, 480)}
+"""What the lobby picture shows: the env, its overrides, the reset seed, how many steps the
+expert acts first (40 steps = 10 s), and the image's (width, height) [px]."""
 
-def run_demo(out: str | os.PathLike[str], scale: str = "tiny", progress: bool = True,
-             command: str = "") -> Path:
-    """Run the demo into ``out``; returns the path of the report."""
+
+def save_lobby_picture(path: str | os.PathLike[str]) -> Path:
+    """Write the top-down picture of the A-lobby (:data:`PICTURE`) to ``path``, a PNG.
+
+    The demo's ``lobby.png`` and the README's ``docs/lobby.png`` (``make picture``) are both
+    this picture, so the README shows what the demo makes.
+    """
     import gymnasium as gym
 
     import envs  # noqa: F401
     from lobby_sim.viz.topdown import render_topdown, save_png
+
+    env = gym.make(PICTURE["env"], overrides=dict(PICTURE["overrides"]))
+    _, info = env.reset(seed=PICTURE["seed"])
+    for _ in range(PICTURE["expert_steps"]):
+        _, _, _, _, info = env.step(info["expert_action"])
+    base = env.unwrapped
+    snap = base.last_snapshot
+    save_png(path, render_topdown(base.cfg, snap, size=PICTURE["size"],
+                                  targets=snap.robot_targets))
+    env.close()
+    return Path(path)
+
+
+def run_demo(out: str | os.PathLike[str], scale: str = "tiny", progress: bool = True,
+             command: str = "") -> Path:
+    """Run the demo into ``out``; returns the path of the report."""
     from policies.eval.online import evaluate_online
     from policies.experiments.table1 import run_table1
     from policies.experiments.visualize import visualize
@@ -57,13 +81,7 @@ def run_demo(out: str | os.PathLike[str], scale: str = "tiny", progress: bool = 
     rec = visualize("a_lobby", str(run), RECORD_SECONDS[scale], ONLINE_SEED, out / "demo.rrd",
                     command=command)
     stamps["rerun recording"] = time.perf_counter() - t
-    env = gym.make("LobbyGreeting-v1", overrides={"arrivals.rate_per_minute": 12.0})
-    _, info = env.reset(seed=3)
-    for _ in range(40):  # 10 s with the expert acting, for the picture
-        _, _, _, _, info = env.step(info["expert_action"])
-    base = env.unwrapped
-    save_png(out / "lobby.png", render_topdown(base.cfg, base.last_snapshot,
-                                               targets=base.last_snapshot.robot_targets))
+    save_lobby_picture(out / "lobby.png")
     for name in ("loss_curve.png",):
         if (run / name).is_file():
             shutil.copyfile(run / name, out / name)
@@ -95,7 +113,7 @@ def run_demo(out: str | os.PathLike[str], scale: str = "tiny", progress: bool = 
                 "seeds": list(range(ONLINE_SEED, ONLINE_SEED + DEMO_EPISODES[scale])),
                 "policies": [str(run), "reactive", "expert"]},
         recording={"seed": ONLINE_SEED, "seconds": RECORD_SECONDS[scale]},
-        picture={"seed": 3, "overrides": {"arrivals.rate_per_minute": 12.0}},
+        picture=PICTURE,
         outputs=sorted(p.name for p in out.iterdir() if p.name != "manifest.json"),
         wall_seconds=total, stage_seconds=stamps))
     return report

@@ -41,7 +41,7 @@ from policies.model.losses import loss_counts, tfvt_loss
 from policies.model.tfvt import TFVT
 from policies.train.data_parallel import Group, run_parallel, usable_cores
 
-__all__ = ["BCConfig", "action_choices", "collate", "evaluate", "train_bc"]
+__all__ = ["BCConfig", "action_choices", "collate", "evaluate", "loss_figure", "train_bc"]
 
 # dtype of each known key after collation; other keys are stacked as they come (or kept as lists).
 _DTYPES = {
@@ -262,10 +262,19 @@ def evaluate(model: TFVT, dataset: Dataset, batch_size: int = 128, trigger_weigh
     return res
 
 
-def _plot(history: list[dict[str, Any]], path: str) -> None:
-    """Loss curves (and validation trigger AP) to a PNG, without touching pyplot's global state."""
+def loss_figure(history: list[dict[str, Any]]) -> Any:
+    """The loss curves (and validation trigger AP) against the epoch, as a matplotlib Figure.
+
+    Built without pyplot (no global state). Epochs are counted from 1 and only whole epochs
+    are ticked: a run of a few epochs would otherwise get ticks such as 1.5.
+
+    Args:
+        history: one dict per epoch: ``epoch`` (from 0), ``train_loss``, and optionally
+            ``val_loss`` and ``val_trigger_ap``.
+    """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
 
     fig = Figure(figsize=(7, 4), dpi=100)
     FigureCanvasAgg(fig)
@@ -276,6 +285,7 @@ def _plot(history: list[dict[str, Any]], path: str) -> None:
     if any(v is not None for v in val):
         ax.plot(ep, [np.nan if v is None else v for v in val], "s-", label="val loss")
     ax.set_xlabel("epoch")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel("loss (eq. 8, trigger ×5)")
     ax.grid(alpha=0.3)
     ap = [h.get("val_trigger_ap") for h in history]
@@ -288,7 +298,12 @@ def _plot(history: list[dict[str, Any]], path: str) -> None:
         ax2.legend(loc="upper center")
     ax.legend(loc="upper right")
     fig.tight_layout()
-    save_figure(fig, path)
+    return fig
+
+
+def _plot(history: list[dict[str, Any]], path: str) -> None:
+    """:func:`loss_figure` to a PNG at ``path``."""
+    save_figure(loss_figure(history), path)
 
 
 def _adam(model: TFVT, cfg: BCConfig) -> torch.optim.Adam:

@@ -230,6 +230,13 @@ def test_render_rgb_array():
     env.reset(seed=0)
     img = env.render()
     assert img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8
+    # The frame carries the colour legend (the lobby is drawn smaller to make room for it).
+    from lobby_sim.viz.topdown import render_topdown
+
+    base = env.unwrapped
+    bare = render_topdown(base.cfg, base.last_snapshot, targets=base.last_snapshot.robot_targets,
+                          legend=False)
+    assert bare.shape == img.shape and not np.array_equal(img, bare)
     # gym.make's "rgb_array_list" (RenderCollection) still works through the entry point.
     env = gym.make("LobbyGreeting-v0", overrides=SMALL, render_mode="rgb_array_list")
     env.reset(seed=0)

@@ -14,7 +14,8 @@ from lobby_sim import World, load_scenario
 from lobby_sim.actions import default_library
 from lobby_sim.pedestrians import Obstacles
 from lobby_sim.snapshot import WorldSnapshot
-from lobby_sim.viz.topdown import INTENTION_COLOURS, render_topdown, save_png
+from lobby_sim.viz.bitmap_font import GLYPH_H, text_mask, text_width
+from lobby_sim.viz.topdown import INTENTION_COLOURS, legend_items, render_topdown, save_png
 
 rerun = pytest.importorskip("rerun")
 
@@ -23,6 +24,7 @@ from lobby_sim.viz.rerun_logger import (  # noqa: E402
     format_action,
     read_recording,
     recorded_entities,
+    recorded_views,
 )
 
 STEP = 0.25  # logging interval [s] (one policy step)
@@ -271,7 +273,8 @@ def test_trails_targets_and_fov(recording):
     assert 2 <= longest <= int(8.0 / STEP) + 1
     fov = _rows(recording.data["/world/robot/fov"])
     cone = np.asarray([s for _, d in fov for s in (d.get("LineStrips2D:strips") or [])][0])
-    robot = np.asarray(recording.cfg.robot.position)
+    x, y = recording.cfg.robot.position
+    robot = np.array([x, recording.cfg.lobby.depth - y])  # logged in the picture's frame
     reach = np.linalg.norm(cone - robot, axis=1)
     assert reach.max() == pytest.approx(recording.cfg.sensor.max_range, rel=1e-4)
 
@@ -354,10 +357,10 @@ def test_rgb_array_pedestrian_disc_at_its_location():
     empty = dataclasses.replace(snap, **WorldSnapshot.empty_arrays(), robot_targets=())
     xy = (5.0, 4.0)  # open floor in a_lobby
     lone = _lone_person(snap, xy, "photo", yaw=0.0)
-    base = render_topdown(cfg, empty)
-    img = render_topdown(cfg, lone)
+    base = render_topdown(cfg, empty, legend=False)
+    img = render_topdown(cfg, lone, legend=False)
     h, w = img.shape[:2]
-    # The same fit as the renderer: margin 8 px, lobby centred.
+    # The same fit as the renderer without a legend: margin 8 px, lobby centred.
     s = min((w - 16) / cfg.lobby.width, (h - 16) / cfg.lobby.depth)
     ox, oy = 0.5 * (w - cfg.lobby.width * s), 0.5 * (h - cfg.lobby.depth * s)
     u, v = ox + xy[0] * s, oy + (cfg.lobby.depth - xy[1]) * s
@@ -371,7 +374,7 @@ def test_rgb_array_pedestrian_disc_at_its_location():
     centre = changed.mean(axis=0)
     assert abs(centre[0] - v) < r and abs(centre[1] - u) < 2 * r
     # A ring is drawn round a target.
-    ringed = render_topdown(cfg, lone, targets=(int(lone.ped_ids[0]),))
+    ringed = render_topdown(cfg, lone, targets=(int(lone.ped_ids[0]),), legend=False)
     assert np.any(ringed != img)
 
 
@@ -396,3 +399,177 @@ def test_save_png(tmp_path):
     back = mpimg.imread(path)
     assert back.shape[:2] == (120, 160)
     assert np.allclose(back[..., :3] * 255.0, img, atol=1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# The legend
+
+
+WALL = (45, 45, 50)  # the renderer's wall colour
+TEXT = (25, 25, 25)  # the legend's text colour
+
+
+def _pixels(img: np.ndarray, colour) -> np.ndarray:
+    """(K, 2) (row, col) of the pixels exactly of ``colour``."""
+    return np.argwhere(np.all(img == np.asarray(colour, np.uint8), axis=2))
+
+
+def _has_text(img: np.ndarray, label: str) -> bool:
+    """Whether ``label`` is written in the text colour somewhere, glyph for glyph."""
+    mask = text_mask(label)
+    dark = np.all(img == np.asarray(TEXT, np.uint8), axis=2)
+    win = np.lib.stride_tricks.sliding_window_view(dark, mask.shape)
+    return bool(np.any(np.all(win == mask, axis=(2, 3))))
+
+
+def _empty_snapshot(cfg):
+    world = World(cfg, np.random.default_rng(1), warmup=0.0)
+    return dataclasses.replace(world.snapshot(), **WorldSnapshot.empty_arrays(), robot_targets=())
+
+
+def test_bitmap_font_widths_and_scale():
+    assert text_width("ab") == 11 and text_width("") == 0 and text_width("ab", 2) == 22
+    one, two = text_mask("lost"), text_mask("lost", 2)
+    assert one.shape == (GLYPH_H, text_width("lost"))
+    assert two.shape == (2 * GLYPH_H, 2 * one.shape[1])
+    assert np.array_equal(two[::2, ::2], one)
+    assert not one[:, 5].any()  # the column between two letters is blank
+    assert not np.array_equal(text_mask("photo"), text_mask("phota"))
+    with pytest.raises(ValueError, match="no glyph"):
+        text_mask("Lost")
+
+
+def test_legend_names_every_intention_colour():
+    labels = [label for label, _, _ in legend_items()]
+    assert set(INTENTION_COLOURS) <= set(labels)
+    assert {"robot", "field of view", "addressed"} <= set(labels)
+    for label, kind, colour in legend_items():
+        if label in INTENTION_COLOURS:
+            assert kind == "person" and colour == INTENTION_COLOURS[label]
+
+
+def test_legend_below_a_wide_lobby_shows_each_intention_colour_and_name():
+    cfg = _scenario()  # a_lobby: 16 m x 12 m, as wide as the 4:3 picture
+    empty = _empty_snapshot(cfg)
+    for size in ((480, 360), (640, 480)):
+        img = render_topdown(cfg, empty, size=size)
+        bare = render_topdown(cfg, empty, size=size, legend=False)
+        assert img.shape == (size[1], size[0], 3) and img.dtype == np.uint8
+        walls = _pixels(img, WALL)
+        assert len(walls) > 0
+        bottom_wall = walls[:, 0].max()
+        for name, colour in INTENTION_COLOURS.items():
+            # No one is in the lobby: the legend's icons are the only pixels of these colours.
+            assert len(_pixels(bare, colour)) == 0, name
+            where = _pixels(img, colour)
+            assert len(where) >= 9, (size, name)
+            assert where[:, 0].min() > bottom_wall, (size, name)  # below the lobby
+            assert _has_text(img, name), (size, name)
+        for label in ("robot", "field of view", "addressed"):
+            assert _has_text(img, label), (size, label)
+        # The lobby made room: it is drawn smaller, still whole (walls inside the image).
+        assert np.ptp(walls[:, 0]) < np.ptp(_pixels(bare, WALL)[:, 0])
+        assert walls[:, 0].min() >= 0 and walls[:, 1].max() < size[0]
+
+
+def test_legend_right_of_a_square_lobby():
+    cfg = load_scenario("b_lobby")  # 14 m x 14 m: a 4:3 picture has room at its side
+    assert cfg.lobby.width == cfg.lobby.depth
+    img = render_topdown(cfg, _empty_snapshot(cfg), size=(640, 480))
+    right_wall = _pixels(img, WALL)[:, 1].max()
+    for name, colour in INTENTION_COLOURS.items():
+        where = _pixels(img, colour)
+        assert len(where) > 0 and where[:, 1].min() > right_wall, name
+        assert _has_text(img, name), name
+
+
+def test_no_legend_where_it_would_not_fit():
+    cfg = _scenario()
+    empty = _empty_snapshot(cfg)
+    small = render_topdown(cfg, empty, size=(60, 45))
+    assert np.array_equal(small, render_topdown(cfg, empty, size=(60, 45), legend=False))
+    # The env's picture has one.
+    assert not np.array_equal(render_topdown(cfg, empty),
+                              render_topdown(cfg, empty, legend=False))
+
+
+# --------------------------------------------------------------------------------------------
+# rerun's view: oriented as the top-down picture, and the blueprint
+
+
+def _two_people(snap: WorldSnapshot, far_xy, near_xy) -> WorldSnapshot:
+    """A snapshot with a 'photo' person at ``far_xy`` and a 'lost' one at ``near_xy``, both
+    looking along +y (towards the far wall), no objects."""
+    arrays = WorldSnapshot.empty_arrays()
+    assert snap.num_pedestrians >= 2
+    two = {k: np.asarray(getattr(snap, k))[:2].copy() for k in arrays if not k.startswith("obj_")}
+    two["positions"] = np.array([far_xy, near_xy], np.float64)
+    two["head_yaw"] = two["body_yaw"] = np.full(2, np.pi / 2)
+    two["intentions"] = np.array(["photo", "lost"])
+    return dataclasses.replace(snap, **{**arrays, **two}, robot_targets=())
+
+
+def test_rerun_view_is_oriented_like_the_topdown_picture(tmp_path):
+    cfg, snap = _busy_snapshot()
+    far, near = (4.0, 10.0), (11.0, 2.0)  # far: near the wall at y = depth
+    two = _two_people(snap, far, near)
+    # The picture: the far person is near its top, the near one near its bottom.
+    img = render_topdown(cfg, two, legend=False)
+    row_far = _pixels(img, INTENTION_COLOURS["photo"])[:, 0].mean()
+    row_near = _pixels(img, INTENTION_COLOURS["lost"])[:, 0].mean()
+    assert row_far < 0.35 * img.shape[0] and row_near > 0.65 * img.shape[0]
+    path = tmp_path / "orient.rrd"
+    with RerunLogger(cfg, path=path, camera_image_size=None) as logger:
+        logger.log_step(two)
+    data = read_recording(path)
+    pos = np.asarray(_rows(data["/world/pedestrians"])[-1][1]["Points2D:positions"])
+    labels = _rows(data["/world/pedestrians"])[-1][1]["Points2D:labels"]
+    assert [lab.split(":")[1] for lab in labels] == ["photo", "lost"]
+    depth = cfg.lobby.depth
+    # rerun's 2D view puts small y on top: the far person's logged y is small.
+    assert pos[0] == pytest.approx([far[0], depth - far[1]])
+    assert pos[1] == pytest.approx([near[0], depth - near[1]])
+    assert pos[0, 1] < pos[1, 1]
+    # Looking at the far wall (world +y) points up in the view: towards smaller logged y.
+    heads = [np.asarray(h) for h in _rows(data["/world/pedestrians/heads"])[-1][1][
+        "LineStrips2D:strips"]]
+    assert heads[0][1, 1] < heads[0][0, 1] and heads[0][1, 0] == pytest.approx(heads[0][0, 0])
+    # The static geometry in the same frame: the robot's desk side of the room is at the bottom.
+    rob = np.asarray(_rows(data["/world/robot"])[-1][1]["Points2D:positions"])[0]
+    assert rob == pytest.approx([cfg.robot.position[0], depth - cfg.robot.position[1]])
+    poi = np.asarray(_rows(data["/world/poi"])[-1][1]["Points2D:positions"])
+    want = np.array([(p.position[0], depth - p.position[1])
+                     for p in cfg.lobby.points_of_interest])
+    assert np.allclose(poi, want)
+    walls = np.concatenate([np.asarray(s) for s in
+                            _rows(data["/world/walls"])[-1][1]["LineStrips2D:strips"]])
+    assert walls[:, 1].min() == pytest.approx(0.0, abs=1e-6)
+    assert walls[:, 1].max() == pytest.approx(depth, abs=1e-6)
+
+
+def test_blueprint_opens_on_lobby_camera_and_model(recording):
+    views = recorded_views(recording.path)
+    by_origin = {v["origin"]: v for v in views}
+    assert {v["application_id"] for v in views} == {"lobby-sim"}  # the recording's app
+    lobby, camera, model = by_origin["/world"], by_origin["/camera"], by_origin["/model"]
+    assert lobby["kind"] == camera["kind"] == "2D" and model["kind"] == "TimeSeries"
+    cfg = recording.cfg
+    # The lobby view shows the whole lobby; the camera view the sensor's whole canvas.
+    xr, yr = lobby["bounds"]["x_range"], lobby["bounds"]["y_range"]
+    assert xr[0] < 0 < cfg.lobby.width < xr[1] and yr[0] < 0 < cfg.lobby.depth < yr[1]
+    assert camera["bounds"] == {"x_range": [0.0, float(cfg.sensor.image_width)],
+                                "y_range": [0.0, float(cfg.sensor.image_height)]}
+    # What those views show is in the recording.
+    ents = recorded_entities(recording.path)
+    for origin in ("/world", "/camera", "/model", "/rewards", "/log"):
+        assert origin in by_origin and any(e.startswith(origin + "/") for e in ents), origin
+
+
+def test_no_blueprint_when_asked(tmp_path):
+    cfg = _scenario()
+    world = World(cfg, np.random.default_rng(2), warmup=1.0)
+    path = tmp_path / "plain.rrd"
+    with RerunLogger(cfg, path=path, camera_image_size=None, blueprint=False) as logger:
+        logger.log_step(world.snapshot())
+    assert recorded_views(path) == []
+    assert "/world/pedestrians" in recorded_entities(path)

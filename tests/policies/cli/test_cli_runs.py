@@ -167,6 +167,12 @@ def test_visualize_writes_a_manifest_beside_the_recording(tmp_path, capsys):
     assert manifest["scenario"] == "a_lobby" and manifest["seed"] == 3
     assert manifest["overrides"]["sensor.feature_dim"] == 16 and manifest["steps"] == 8
     assert str(path) in capsys.readouterr().out
+    # The viewer opens on the lobby, the camera and the model's curves (the blueprint's views).
+    from lobby_sim.viz.rerun_logger import recorded_views
+
+    kinds = {v["origin"]: v["kind"] for v in recorded_views(rrd)}
+    assert kinds["/world"] == "2D" and kinds["/camera"] == "2D"
+    assert kinds["/model"] == "TimeSeries"
 
 
 def test_evaluate_online_writes_a_manifest(made, tmp_path):

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
-from lobby_sim.viz.rerun_logger import recorded_entities
+from lobby_sim.viz.rerun_logger import recorded_entities, recorded_views
 from policies.experiments.demo import run_demo
 
 
@@ -21,7 +22,16 @@ def test_demo_pipeline_writes_report_and_recording(tmp_path):
     assert rrd.is_file()
     entities = recorded_entities(rrd)
     assert "/world/pedestrians" in entities and "/model/trigger_prob" in entities
-    assert (tmp_path / "demo" / "lobby.png").is_file()
+    # The README's picture (`make picture`) is made the same way: at least the same size.
+    import matplotlib.image as mpimg
+
+    from policies.experiments.demo import PICTURE
+
+    picture = mpimg.imread(tmp_path / "demo" / "lobby.png")
+    assert picture.shape[:2] == (PICTURE["size"][1], PICTURE["size"][0])
+    docs = Path(__file__).resolve().parents[3] / "docs" / "lobby.png"
+    assert mpimg.imread(docs).shape == picture.shape
+    assert {v["origin"] for v in recorded_views(rrd)} >= {"/world", "/camera", "/model"}
     assert (tmp_path / "demo" / "online" / "online.png").is_file()
     # What made every output: the demo's own manifest, and those of its parts.
     manifest = json.loads((tmp_path / "demo" / "manifest.json").read_text())

@@ -191,3 +191,21 @@ class FailsInWorker(Toy):
 def test_a_failing_worker_process_is_reported(tmp_path):
     with pytest.raises(RuntimeError, match="shard 7 is unreadable"):
         train_bc(make_model(), FailsInWorker(16), None, tmp_path, fast_cfg(processes=2))
+
+
+@pytest.mark.parametrize("epochs", [2, 3, 5])
+def test_loss_curve_ticks_only_whole_epochs(epochs):
+    from policies.train.bc import loss_figure
+
+    history = [{"epoch": e, "train_loss": 1.0 / (e + 1), "val_loss": 1.2 / (e + 1),
+                "val_trigger_ap": 0.5} for e in range(epochs)]
+    fig = loss_figure(history)
+    fig.canvas.draw()  # the locator places the ticks at draw time
+    ax = fig.axes[0]
+    lo, hi = ax.get_xlim()
+    ticks = [t for t in ax.get_xticks() if lo <= t <= hi]
+    assert ticks and all(float(t).is_integer() for t in ticks), ticks
+    labels = [t.get_text() for t in ax.get_xticklabels() if t.get_text()]
+    assert labels and all(lab.lstrip("−-").isdigit() for lab in labels), labels
+    # Every epoch the run had is plotted, first to last.
+    assert list(ax.lines[0].get_xdata()) == list(range(1, epochs + 1))
