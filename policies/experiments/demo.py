@@ -43,6 +43,35 @@ PRETRAINED_ROW = "TFVT (pretrained)"
 TINY_ROW = "TFVT (trained by this demo)"
 
 
+PICTURE = {"env": "LobbyGreeting-v1", "overrides": {"arrivals.rate_per_minute": 12.0},
+           "seed": 3, "expert_steps": 40, "size": (640, 480)}
+"""What the lobby picture shows: the env, its overrides, the reset seed, how many steps the
+expert acts first (40 steps = 10 s), and the image's (width, height) [px]."""
+
+
+def save_lobby_picture(path: str | os.PathLike[str]) -> Path:
+    """Write the top-down picture of the A-lobby (:data:`PICTURE`) to ``path``, a PNG.
+
+    The demo's ``lobby.png`` and the README's ``docs/lobby.png`` (``make picture``) are both
+    this picture, so the README shows what the demo makes.
+    """
+    import gymnasium as gym
+
+    import envs  # noqa: F401
+    from lobby_sim.viz.topdown import render_topdown, save_png
+
+    env = gym.make(PICTURE["env"], overrides=dict(PICTURE["overrides"]))
+    _, info = env.reset(seed=PICTURE["seed"])
+    for _ in range(PICTURE["expert_steps"]):
+        _, _, _, _, info = env.step(info["expert_action"])
+    base = env.unwrapped
+    snap = base.last_snapshot
+    save_png(path, render_topdown(base.cfg, snap, size=PICTURE["size"],
+                                  targets=snap.robot_targets))
+    env.close()
+    return Path(path)
+
+
 class Stages:
     """One progress line over the demo's stages: ``stage k/n: <what> [elapsed]``."""
 
@@ -80,10 +109,6 @@ def _pretrained_available() -> bool:
 def run_demo(out: str | os.PathLike[str], scale: str = "tiny", progress: bool = True,
              command: str = "") -> Path:
     """Run the demo into ``out``; returns the path of the report."""
-    import gymnasium as gym
-
-    import envs  # noqa: F401
-    from lobby_sim.viz.topdown import render_topdown, save_png
     from policies.eval.online import evaluate_online, markdown_table
     from policies.experiments.demo_report import demo_report
     from policies.experiments.table1 import run_table1, stage_count
@@ -117,13 +142,7 @@ def run_demo(out: str | os.PathLike[str], scale: str = "tiny", progress: bool = 
                         out / "demo.rrd", command=command)
         stamps["rerun recording"] = time.perf_counter() - t
         stages("report")
-        env = gym.make("LobbyGreeting-v1", overrides={"arrivals.rate_per_minute": 12.0})
-        _, info = env.reset(seed=3)
-        for _ in range(40):  # 10 s with the expert acting, for the picture
-            _, _, _, _, info = env.step(info["expert_action"])
-        base = env.unwrapped
-        save_png(out / "lobby.png", render_topdown(base.cfg, base.last_snapshot,
-                                                   targets=base.last_snapshot.robot_targets))
+        save_lobby_picture(out / "lobby.png")
         for name in ("loss_curve.png",):
             if (run / name).is_file():
                 shutil.copyfile(run / name, out / name)
@@ -146,7 +165,7 @@ def run_demo(out: str | os.PathLike[str], scale: str = "tiny", progress: bool = 
                     "policies": list(names)},
             recording={"seed": ONLINE_SEED, "seconds": RECORD_SECONDS[scale],
                        "policy": recorded},
-            picture={"seed": 3, "overrides": {"arrivals.rate_per_minute": 12.0}},
+            picture=PICTURE,
             outputs=sorted(p.name for p in out.iterdir() if p.name != "manifest.json"),
             wall_seconds=total, stage_seconds=stamps))
     finally:
