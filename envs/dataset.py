@@ -607,14 +607,28 @@ def _check_shard(path: Path, deep: bool) -> dict[str, Any]:
     return meta
 
 
+MAPPED_FILES = ("features", "video")
+"""Shard files kept memory-mapped (the bulk of a shard); the others are small and read into
+memory, because each mapping holds a file descriptor: 16 per shard would exhaust the usual
+limit of open files (1024-20000) at a few hundred to a thousand episodes."""
+
+
+def _load_array(path: Path, mapped: bool) -> np.ndarray:
+    if mapped:
+        return np.load(path, mmap_mode="r")
+    arr = np.load(path)
+    arr.flags.writeable = False  # read-only like the mapped ones: a shard is never changed
+    return arr
+
+
 class Shard:
-    """One episode, memory-mapped."""
+    """One episode: its bulky arrays memory-mapped, the others in memory (read-only)."""
 
     def __init__(self, path: Path, deep: bool = True):
         self.path = path
         self.meta = _check_shard(path, deep)
         names = SHARD_FILES + tuple(k for k in OPTIONAL_FILES if k in self.meta["sha256"])
-        self.arrays = {k: np.load(path / f"{k}.npy", mmap_mode="r") for k in names}
+        self.arrays = {k: _load_array(path / f"{k}.npy", k in MAPPED_FILES) for k in names}
         self.seed = int(self.meta["seed"])
         self.steps = int(self.meta["steps"])
 

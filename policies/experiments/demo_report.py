@@ -86,16 +86,17 @@ def _reading(rows: dict[str, dict[str, tuple]]) -> str:
     m, r = rows[model]["success"], rows[reactive]["success"]
     if math.isnan(m[0]) or math.isnan(r[0]):
         return ""
+    paper = " (the paper's study: proactive 100%, reactive 80% of visitors served)"
     if m[1] > r[2]:
-        verdict = "higher, and the 95% intervals do not overlap"
+        verdict = "higher, and the 95% intervals do not overlap, as in the paper" + paper
     elif m[2] < r[1]:
-        verdict = "lower, and the 95% intervals do not overlap"
+        verdict = "lower, and the 95% intervals do not overlap, unlike the paper" + paper
     else:
-        verdict = "not clearly different: the 95% intervals overlap"
+        verdict = ("not clearly different: the 95% intervals overlap (more episodes, "
+                   "`lobby-sim evaluate-online --episodes`, narrow them)")
     return (f"{model} engaged {_pct(m)} of the receptive visitors, the reactive policy "
             f"{_pct(r)}: {verdict}. Its annoyance rate was {_pct(rows[model]['annoyance'])} "
-            "(the reactive policy, which only answers, never annoys). The paper's study found "
-            "the same direction (proactive 100%, reactive 80% of visitors served).")
+            "(the reactive policy, which only answers, never annoys).")
 
 
 def demo_report(table: dict[str, Any], rows: dict[str, dict[str, tuple]], online_table: str,

@@ -59,6 +59,22 @@ def test_frames_are_stored_once_and_sparse(dataset):
     assert sh["features"].shape[0] < sh.steps * ds.max_tokens
 
 
+def test_a_loaded_dataset_holds_one_open_file_per_shard(dataset):
+    # Each memory map holds a file descriptor; mapping all 14 arrays of each shard ran a
+    # 1280-episode training out of open files (errno 24). Only the features stay mapped.
+    import os
+
+    before = len(os.listdir("/proc/self/fd"))
+    ds = EpisodeDataset(dataset)
+    opened = len(os.listdir("/proc/self/fd")) - before
+    assert opened <= len(ds.shards)
+    sh = ds.shards[0]
+    assert isinstance(sh["features"], np.memmap)
+    assert not isinstance(sh["boxes"], np.memmap)
+    with pytest.raises(ValueError):  # read-only, as the mapped arrays
+        sh["boxes"][0, 0] = 1.0
+
+
 def test_manifest_describes_the_data(dataset):
     m = json.loads((dataset / "manifest.json").read_text())
     assert m["schema_version"] == 1 and m["seeds"] == [10, 11, 12]

@@ -17,7 +17,17 @@ def test_demo_pipeline_writes_report_and_recording(tmp_path):
     for row in ("| w/o self-memory | trigger_only |", "| paper's setting | trigger_only |",
                 "A event P / R / F1 (busy)"):
         assert row in table, row
-    assert "| reactive |" in text and "rerun " in text
+    assert "| reactive (wake word) |" in text and "rerun " in text
+    # The report explains itself: what is compared, what the figures mean, the paper beside.
+    for part in ("## What is compared", "## What the figures mean", "**AP**", "**AR**",
+                 "**Success rate**", "**Latency**", "| paper (ICRA 2021) |",
+                 "| trained by this demo |", "| TFVT (trained by this demo) |"):
+        assert part in text, part
+    # The shipped model acts in the study and the recording.
+    assert "| TFVT (pretrained) |" in text and "| pretrained (shipped) |" in text
+    assert json.loads((tmp_path / "demo" / "demo.manifest.json").read_text())["policy"] == \
+        "pretrained"
+    assert "nan" not in text.split("## Simulated user study")[1]
     rrd = tmp_path / "demo" / "demo.rrd"
     assert rrd.is_file()
     entities = recorded_entities(rrd)
