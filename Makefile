@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 EXTRAS := $(VENV)/.installed-extras
 
-.PHONY: demo picture test test-slow lint bench clean
+.PHONY: demo picture pretrained test test-slow lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,11 @@ picture: $(STAMP)
 	PYTHONHASHSEED=0 $(PY) -c "from policies.experiments.demo import save_lobby_picture; \
 	save_lobby_picture('docs/lobby.png')"
 
+# Re-make the shipped pretrained TFVT (policies/weights/, docs/pretrained.md) from nothing,
+# seeded: about an hour on 2 CPU cores.
+pretrained: $(STAMP)
+	PYTHONHASHSEED=0 $(VENV)/bin/lobby-sim make-pretrained --out pretrained_out --install
+
 test: $(EXTRAS)
 	PYTHONHASHSEED=0 $(PY) -m pytest -q
 
@@ -41,4 +46,4 @@ bench: $(STAMP)
 	$(VENV)/bin/lobby-sim bench all
 
 clean:
-	rm -rf $(VENV) demo_out build *.egg-info
+	rm -rf $(VENV) demo_out pretrained_out build *.egg-info

@@ -35,6 +35,7 @@ _LAZY = {
     "train_bc": "train.bc",
     "collate": "train.bc",
     "train_run": "train.runs",
+    "load_pretrained": "train.pretrained",
     "evaluate_run": "eval.offline",
 }
 
