@@ -6,6 +6,13 @@ Ids: ``LobbyGreeting-v0`` (kwargs ``scenario``, ``history``, ``render_mode``, ``
 ``LobbyGreeting-BLobby-v1`` are the same with ``self_memory=True``: the observation also holds
 the robot's own interaction state (``addressed``, ``robot``; see :class:`LobbyGreetingEnv`).
 Their entry point is :func:`envs.lobby_env.make_env`, which returns a :class:`LobbyGreetingEnv`.
+
+Episode length: ``gym.make(id).spec.max_episode_steps`` is the env's own length in steps,
+:func:`episode_steps` of its scenario (every preset: 60 s at 4 Hz = 240, also
+:data:`DEFAULT_EPISODE_STEPS`). The env truncates itself; the ids register no ``TimeLimit``,
+because ``gym.make`` would apply a registered one to every scenario and cut one with longer
+episodes (``overrides={"episode.seconds": 120}``) at 240 steps. ``gym.make(id,
+max_episode_steps=n)`` still adds one, as for any id.
 """
 
 from __future__ import annotations
@@ -14,7 +21,8 @@ import warnings
 
 from gymnasium.envs.registration import register, registry
 
-from envs.lobby_env import LobbyGreetingEnv
+from envs.lobby_env import LobbyGreetingEnv, episode_steps
+from lobby_sim.config import load_scenario
 
 PRESET_IDS: dict[str, str] = {
     "LobbyGreeting-ALobby-v0": "a_lobby",
@@ -34,6 +42,10 @@ ENV_IDS: tuple[str, ...] = ("LobbyGreeting-v0", "LobbyGreeting-ALobby-v0",
 """Every id this package registers."""
 
 
+DEFAULT_EPISODE_STEPS: int = episode_steps(load_scenario("a_lobby"))
+"""Steps of an episode of the ids' registered scenarios (a_lobby and b_lobby: 240)."""
+
+
 def _register() -> None:
     generic = {"LobbyGreeting-v0": "a_lobby", "LobbyGreeting-v1": "a_lobby"}
     for env_id, scenario in {**generic, **PRESET_IDS}.items():
@@ -51,4 +63,5 @@ _register()
 # "is out of date, consider upgrading" notice on every gym.make of a v0 id is not true here.
 warnings.filterwarnings("ignore", message=r".*LobbyGreeting-(ALobby-|BLobby-)?v0 is out of date")
 
-__all__ = ["ENV_IDS", "PRESET_IDS", "SELF_MEMORY_IDS", "LobbyGreetingEnv"]
+__all__ = ["DEFAULT_EPISODE_STEPS", "ENV_IDS", "PRESET_IDS", "SELF_MEMORY_IDS",
+           "LobbyGreetingEnv", "episode_steps"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -9,6 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.envs.registration import EnvSpec
 
 from envs.type_aliases import ActionArray, InfoDict, ObsDict, ResetReturn, RewardTerms, StepReturn
 from lobby_sim.actions import ActionLibrary, default_library
@@ -25,9 +28,24 @@ WARMUP_SECONDS = 20.0
 
 
 def _check_render_mode(render_mode: str | None) -> None:
+    # No "human" window: a live view is rerun's viewer, which a wrapper spawns (and which
+    # cannot be checked headless), so "human" is refused rather than half supported.
     if render_mode not in (None, *LobbyGreetingEnv.metadata["render_modes"]):
-        raise ValueError("render_mode: expected None or 'rgb_array' (or 'rgb_array_list' via"
-                         f" gym.make); there is no window ('human'), got {render_mode!r}")
+        raise ValueError("render_mode: expected None or 'rgb_array' ('rgb_array_list' via"
+                         " gym.make; no window: for a live view use envs.wrappers.RerunRecorder"
+                         f"(env, path, spawn=True)), got {render_mode!r}")
+
+
+def episode_steps(cfg: ScenarioConfig) -> int:
+    """Steps an episode of ``cfg`` runs before the env truncates it.
+
+    One step is ``sim_hz // policy_hz`` physics substeps of ``1 / sim_hz`` s (0.25 s by
+    default), and the env truncates once ``episode.seconds`` are reached (60 s: 240 steps).
+    """
+    ep = cfg.episode
+    step_seconds = (ep.sim_hz // ep.policy_hz) / ep.sim_hz
+    # The same tolerance as _is_truncated, so both count the same steps.
+    return max(1, math.ceil((ep.seconds - 1e-9) / step_seconds))
 
 
 def make_env(render_mode: str | None = None, **kwargs: Any) -> gym.Env:
@@ -93,7 +111,11 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
     arriving, then the first observation is taken.
 
     ## Episode End
-    Never terminated; truncated after ``episode.seconds`` of the scenario (default 60 s).
+    Never terminated; truncated after ``episode.seconds`` of the scenario (default 60 s, 240
+    steps at 4 Hz). This truncation is the authority on the episode length: the ids register no
+    ``TimeLimit`` (one fixed at 240 would cut a longer scenario short), and ``env.spec.
+    max_episode_steps`` reports this env's own length (:attr:`episode_steps`), so tools that
+    read it, or ``gym.make(env.spec)``, agree with the env for every scenario.
 
     ## Arguments
     ``scenario`` (a preset name such as "a_lobby" / "b_lobby", a YAML path or a
@@ -131,6 +153,29 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+    _spec: EnvSpec | None = None
+
+    @property
+    def spec(self) -> EnvSpec | None:
+        """The spec ``gym.make`` gave this env, with ``max_episode_steps`` = :attr:`episode_steps`.
+
+        ``gym.make`` stores the unwrapped env's spec with ``max_episode_steps=None``; reading it
+        back with the env's own length tells tools the truth for whatever scenario it runs.
+        (Wrappers cache their copy when first read: after ``reset(options={"config": ...})``
+        to a scenario of another length, read ``env.unwrapped.spec``.)
+        """
+        if self._spec is None:
+            return None
+        return dataclasses.replace(self._spec, max_episode_steps=self.episode_steps)
+
+    @spec.setter
+    def spec(self, value: EnvSpec | None) -> None:
+        self._spec = value
+
+    @property
+    def episode_steps(self) -> int:
+        """Steps an episode of the current scenario runs (:func:`envs.lobby_env.episode_steps`)."""
+        return episode_steps(self.cfg)
 
     def __init__(
         self,

@@ -4,7 +4,8 @@ Sub-packages, each importing only from those listed before it (a test enforces t
 
 * ``policies.common``       metrics and statistics (numpy only);
 * ``policies.model``        TFVT, its token packing and masks, the loss, inference (plain torch);
-* ``policies.train``        behaviour cloning, runs, validation thresholds, DAgger, PPO (SB3);
+* ``policies.train``        behaviour cloning, runs, validation thresholds, DAgger, PPO (SB3),
+                            a token features extractor for stock SB3 policies;
 * ``policies.video``        the clip-level video baseline: its model and trainer;
 * ``policies.eval``         offline Table I scoring, the online (user-study) evaluation;
 * ``policies.experiments``  Table I, the demo, rerun recordings;
@@ -35,6 +36,7 @@ _LAZY = {
     "train_bc": "train.bc",
     "collate": "train.bc",
     "train_run": "train.runs",
+    "TokenFeaturesExtractor": "train.sb3_extractor",
     "evaluate_run": "eval.offline",
 }
 

@@ -1,12 +1,22 @@
 """RL benchmark: PPO env-steps per second end to end (collection plus updates).
 
-The ``cpu`` TFVT preset, D 512, history 10, 2 ``SubprocVecEnv`` workers, for two policy
-configurations in the same process: ``lobby-sim finetune``'s default (only the heads learn,
-category sampling; the transformer's encoding of a rollout row is computed once per update)
-and PPO on every weight with the softmax action. Then where the time goes (collection: env
-stepping vs the policy's forward; update: PPO epochs), from timers around the two phases.
+Suite ``tfvt``: the ``cpu`` TFVT preset, D 512, history 10, 2 ``SubprocVecEnv`` workers, for two
+policy configurations in the same process: ``lobby-sim finetune``'s default (only the heads
+learn, category sampling; the transformer's encoding of a rollout row is computed once per
+update) and PPO on every weight with the softmax action. Then where the time goes (collection:
+env stepping vs the policy's forward; update: PPO epochs), from timers around the two phases.
 
-Run: ``lobby-sim bench rl`` (or ``python benchmarks/bench_rl.py`` from a checkout).
+Suite ``stock`` (issue #16): stock SB3 PPO with ``MultiInputPolicy`` on ``LobbyGreeting-v1``
+(D 512, one env, SB3's defaults but ``n_steps``), side by side in one process: SB3's default
+extractor (``CombinedExtractor``: every key flattened, 102,400 feature values into a 13.4M-weight
+MLP) and :class:`policies.train.sb3_extractor.TokenFeaturesExtractor`; beside them the env alone
+(random actions), the ceiling of collection. Env-steps/s of collection (``collect_rollouts``,
+timed by callbacks) and of ``learn`` end to end (collection plus the 10-epoch update), and the
+ratios. Issue #16's bar: the extractor collects at >= 5x the default's rate. The suite's
+default run takes about 40 s on 2 shared cores.
+
+Run: ``lobby-sim bench rl`` (both suites; ``--suite stock`` or ``--suite tfvt`` for one), or
+``python benchmarks/bench_rl.py`` from a checkout.
 """
 
 from __future__ import annotations
@@ -28,20 +38,59 @@ def run_config(vec, bc_path: Path, steps: int, n_steps: int, trainable: str,
                action_sampling: str) -> dict:
     """PPO with one policy configuration on ``vec``: wall time and where it went."""
     from stable_baselines3 import PPO
-    from stable_baselines3.common.callbacks import BaseCallback
 
+    from lobby_sim.actions import default_library
+    from policies.model.action_groups import action_groups
     from policies.train.ppo_callbacks import PhaseThreads
     from policies.train.ppo_policy import IndexedRolloutBuffer, TFVTActorCriticPolicy
 
+    # As `lobby-sim finetune`: category sampling needs the library's categories (the bench's
+    # model is built on the shipped library).
     model = PPO(TFVTActorCriticPolicy, vec, n_steps=n_steps, batch_size=64, n_epochs=4,
                 seed=0, device="cpu", rollout_buffer_class=IndexedRolloutBuffer,
                 policy_kwargs={"bc_checkpoint": str(bc_path), "trainable": trainable,
-                               "action_sampling": action_sampling})
+                               "action_sampling": action_sampling,
+                               "groups": action_groups(default_library())})
+
+    # Time the policy's forward alone, at the collection batch size (1 thread, as collection).
+    torch.set_num_threads(1)
+    obs = vec.reset()
+    t = time.perf_counter()
+    for _ in range(20):
+        with torch.no_grad():
+            model.policy.predict(obs)
+    forward_ms = (time.perf_counter() - t) / 20 * 1e3
+    phases = phase_timer()
+    t0 = time.perf_counter()
+    # As `lobby-sim finetune`: 1 torch thread while the env workers step, all during updates.
+    model.learn(steps, callback=[PhaseThreads(), phases])
+    wall = time.perf_counter() - t0
+    phases.update += time.perf_counter() - phases._t
+    return {"steps": model.num_timesteps, "wall": wall, "collect": phases.collect,
+            "update": phases.update, "forward_ms": forward_ms,
+            "steps_per_second": model.num_timesteps / wall}
+
+
+STOCK_GOAL = 5.0
+"""Issue #16's bar: collection with the token extractor vs stock ``MultiInputPolicy``."""
+
+
+def phase_timer():
+    """An SB3 callback timing PPO's two phases [s]: ``.collect`` and ``.update``.
+
+    ``.collect`` sums the time inside ``collect_rollouts``, ``.update`` the time between
+    rollouts (``learn``'s setup, the first reset, is in neither); add the time after ``learn``
+    returns to ``.update`` yourself.
+    """
+    from stable_baselines3.common.callbacks import BaseCallback
 
     class Phases(BaseCallback):
         def __init__(self):
             super().__init__()
             self.collect = self.update = 0.0
+            self._t = time.perf_counter()
+
+        def _on_training_start(self):
             self._t = time.perf_counter()
 
         def _on_rollout_start(self):
@@ -57,32 +106,142 @@ def run_config(vec, bc_path: Path, steps: int, n_steps: int, trainable: str,
         def _on_step(self):
             return True
 
-    # Time the policy's forward alone, at the collection batch size (1 thread, as collection).
-    torch.set_num_threads(1)
-    obs = vec.reset()
-    t = time.perf_counter()
-    for _ in range(20):
-        with torch.no_grad():
-            model.policy.predict(obs)
-    forward_ms = (time.perf_counter() - t) / 20 * 1e3
-    phases = Phases()
+    return Phases()
+
+
+def stock_row(vec, n_steps: int, rollouts: int, extractor: bool) -> dict:
+    """Stock SB3 PPO ``MultiInputPolicy`` on ``vec``: weights, collection and learn rates.
+
+    Args:
+        vec: the SB3 vector env (one LobbyGreeting env).
+        n_steps: PPO's rollout length.
+        rollouts: rollouts (and updates) ``learn`` runs.
+        extractor: use :class:`TokenFeaturesExtractor` (else SB3's default extractor).
+    """
+    from stable_baselines3 import PPO
+
+    from policies.train.sb3_extractor import TokenFeaturesExtractor
+
+    kwargs = {"features_extractor_class": TokenFeaturesExtractor} if extractor else None
+    model = PPO("MultiInputPolicy", vec, n_steps=n_steps, seed=0, device="cpu",
+                policy_kwargs=kwargs)
+    phases = phase_timer()
     t0 = time.perf_counter()
-    # As `lobby-sim finetune`: 1 torch thread while the env workers step, all during updates.
-    model.learn(steps, callback=[PhaseThreads(), phases])
+    model.learn(n_steps * rollouts * vec.num_envs, callback=phases)
     wall = time.perf_counter() - t0
     phases.update += time.perf_counter() - phases._t
-    return {"steps": model.num_timesteps, "wall": wall, "collect": phases.collect,
-            "update": phases.update, "forward_ms": forward_ms,
-            "steps_per_second": model.num_timesteps / wall}
+    steps = model.num_timesteps
+    return {"params": sum(p.numel() for p in model.policy.parameters()), "steps": steps,
+            "collect": phases.collect, "update": phases.update, "wall": wall,
+            "collect_rate": steps / phases.collect, "learn_rate": steps / wall}
+
+
+def env_alone_rate(env_id: str, overrides: dict, seconds: float) -> float:
+    """Steps/s of the env alone under random actions (what a fresh policy does)."""
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers the ids)
+    from policies.cli.bench.common import best_rate
+
+    env = gym.make(env_id, overrides=overrides)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+
+    def work() -> int:
+        for _ in range(10):
+            if env.step(env.action_space.sample())[3]:
+                env.reset()
+        return 10
+
+    rate = best_rate(work, seconds, repeats=2)
+    env.close()
+    return rate
+
+
+def stock(args: argparse.Namespace) -> dict:
+    """The stock-SB3 suite: print its table, return its rows."""
+    from policies.train.finetune import make_vec
+
+    overrides = {"sensor.feature_dim": args.feature_dim}
+    old_threads = torch.get_num_threads()
+    old_validate = torch.distributions.Distribution._validate_args
+    torch.set_num_threads(args.threads)
+    # SB3 builds 21 torch Categoricals per step for this action space (the id and 20 target
+    # bits); their argument checks are a share of collection that no extractor removes.
+    torch.distributions.Distribution.set_default_validate_args(not args.no_validate_args)
+    try:
+        base = baseline_ops_per_second()
+        alone = env_alone_rate("LobbyGreeting-v1", overrides, 1.0)
+        vec = make_vec("a_lobby", 1, 0, overrides, self_memory=True)
+        rows: dict[str, dict] = {}
+        # Interleaved rounds, the best of each row kept: a shared machine's load drifts
+        # between rows; what is left is the rows' own difference.
+        for _ in range(args.repeats):
+            for name in ("default", "token"):
+                r = stock_row(vec, args.n_steps, args.rollouts, extractor=name == "token")
+                if name not in rows or r["learn_rate"] > rows[name]["learn_rate"]:
+                    rows[name] = r
+        vec.close()
+    finally:
+        torch.set_num_threads(old_threads)
+        torch.distributions.Distribution.set_default_validate_args(old_validate)
+    d, t = rows["default"], rows["token"]
+    print(f"stock SB3 PPO MultiInputPolicy on LobbyGreeting-v1: D {args.feature_dim}, history "
+          f"10, 1 env, n_steps {args.n_steps}, {args.rollouts} rollout(s) + update(s) of 10 "
+          f"epochs, best of {args.repeats} interleaved round(s), torch threads "
+          f"{args.threads}, torch distribution argument checks "
+          f"{'off' if args.no_validate_args else 'on (the default)'}; baseline "
+          f"{base / 1e3:.0f} k small numpy ops/s (same process); the env alone (random "
+          f"actions): {alone:.0f} steps/s\n")
+    print("| features extractor | weights | env-steps | collection [s] | collection "
+          "env-steps/s | update [s] | learn env-steps/s (SB3's time/fps) |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name, label in (("default", "SB3 default (CombinedExtractor)"),
+                        ("token", "TokenFeaturesExtractor")):
+        r = rows[name]
+        print(f"| {label} | {r['params'] / 1e6:.2f}M | {r['steps']} | {r['collect']:.1f} | "
+              f"{r['collect_rate']:.1f} | {r['update']:.1f} | {r['learn_rate']:.1f} |")
+    collect_ratio = t["collect_rate"] / d["collect_rate"]
+    learn_ratio = t["learn_rate"] / d["learn_rate"]
+    print(f"| ratio token / default | {d['params'] / t['params']:.0f}x fewer | | | "
+          f"{collect_ratio:.1f}x (bar {STOCK_GOAL:.0f}x: "
+          f"{'met' if collect_ratio >= STOCK_GOAL else 'missed'}) | | {learn_ratio:.1f}x |")
+    return {"stock/default": d, "stock/token": t, "env_alone": alone,
+            "collect_ratio": collect_ratio, "learn_ratio": learn_ratio}
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--steps", type=int, default=1024, help="env steps to time per row")
-    ap.add_argument("--envs", type=int, default=2)
+    ap.add_argument("--suite", choices=("all", "tfvt", "stock"), default="all",
+                    help="tfvt: the TFVT policy's PPO; stock: stock SB3 PPO, default vs token "
+                         "extractor (default: both)")
+    ap.add_argument("--steps", type=int, default=1024, help="tfvt: env steps to time per row")
+    ap.add_argument("--envs", type=int, default=2, help="tfvt: env workers")
     ap.add_argument("--n-steps", type=int, default=256, help="rollout length per env")
     ap.add_argument("--feature-dim", type=int, default=512)
+    ap.add_argument("--rollouts", type=int, default=1,
+                    help="stock: rollouts (each followed by an update) per row")
+    ap.add_argument("--repeats", type=int, default=2,
+                    help="stock: interleaved rounds of both rows, the best of each kept")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="stock: torch threads for both rows (1: small ops on a shared "
+                         "machine run faster without a second, spinning thread)")
+    ap.add_argument("--no-validate-args", action="store_true",
+                    help="stock: torch.distributions.Distribution.set_default_validate_args("
+                         "False) for both rows (a user-side switch; SB3 leaves it on)")
     args = ap.parse_args(argv)
+    out: dict = {}
+    if args.suite in ("all", "tfvt"):
+        out |= tfvt(args)
+    if args.suite == "all":
+        print()
+    if args.suite in ("all", "stock"):
+        out |= stock(args)
+    return out
+
+
+def tfvt(args: argparse.Namespace) -> dict:
+    """The TFVT suite: print its tables, return its rows."""
     from policies.train.finetune import make_vec
     from policies.train.runs import build_model
 
