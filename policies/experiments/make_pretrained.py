@@ -105,7 +105,7 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
     for lob in LOBBIES:
         results, tables[lob] = evaluate_online(
             [str(shipped), "reactive", "expert"], lob, online_episodes, SEEDS[lob]["online"],
-            out_dir=out / f"online_{lob}", progress=progress, command=command)
+            out_dir=out / f"online_{lob}", progress=progress, command=command, workers=2)
         online[lob] = {("TFVT (pretrained)" if k == shipped.name else k): v
                        for k, v in results.items()}
         tables[lob] = tables[lob].replace(f"| {shipped.name} |", "| TFVT (pretrained) |")
