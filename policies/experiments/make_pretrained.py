@@ -17,11 +17,12 @@ Layout of ``OUT``::
     pretrained.md                             the report
     manifest.json                             what made them (written last)
 
-Resumable: a finished dataset, run or export is reused (an unfinished run continues).
+Resumable: a finished dataset, run, export or study is reused (an unfinished run continues).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import time
@@ -32,7 +33,7 @@ from envs.dataset import generate
 from lobby_sim.atomic_write import save_json, save_text
 from policies.common.provenance import provenance
 from policies.eval.offline import evaluate_run
-from policies.eval.online import evaluate_online
+from policies.eval.online import evaluate_online, markdown_table
 from policies.train.pretrained import (
     WEIGHTS_DIR,
     WEIGHTS_NAME,
@@ -103,9 +104,15 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
     online: dict[str, Any] = {}
     tables: dict[str, str] = {}
     for lob in LOBBIES:
-        results, tables[lob] = evaluate_online(
-            [str(shipped), "reactive", "expert"], lob, online_episodes, SEEDS[lob]["online"],
-            out_dir=out / f"online_{lob}", progress=progress, command=command, workers=2)
+        study = out / f"online_{lob}"
+        if (study / "manifest.json").is_file():  # a finished study (its manifest comes last)
+            results = json.loads((study / "online.json").read_text())["summary"]
+            tables[lob] = markdown_table(results)
+        else:
+            results, tables[lob] = evaluate_online(
+                [str(shipped), "reactive", "expert"], lob, online_episodes,
+                SEEDS[lob]["online"], out_dir=study, progress=progress, command=command,
+                workers=2)
         online[lob] = {("TFVT (pretrained)" if k == shipped.name else k): v
                        for k, v in results.items()}
         tables[lob] = tables[lob].replace(f"| {shipped.name} |", "| TFVT (pretrained) |")
@@ -117,7 +124,9 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
                                           SEEDS[lob]["online"] + online_episodes - 1]}
                          for lob in LOBBIES},
                "wall_seconds": time.perf_counter() - t0, "stage_seconds": stamps}
-    export_pretrained(run, export, extra={"results": results})  # same weights, with results
+    # The same weights and thresholds, with the results in the record.
+    export_pretrained(run, export, extra={"results": results},
+                      thresholds=pretrained_record(pt)["thresholds"])
     save_text(out / "pretrained.md", report(pretrained_record(pt), tables, command))
     if install:
         WEIGHTS_DIR.mkdir(exist_ok=True)

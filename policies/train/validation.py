@@ -163,23 +163,47 @@ def validation_threshold(model: TFVT, run: str | os.PathLike[str], scenario: str
         RunError: when the run has no validation episodes, their dataset is gone, or they hold
             no expert trigger (max F1 is undefined then).
     """
-    if score not in SCORES:
-        raise ValueError(f"score: expected one of {SCORES}, got {score!r}")
+    return validation_thresholds(model, run, [(scenario, score)], manifest)[0]
+
+
+def validation_thresholds(model: TFVT, run: str | os.PathLike[str],
+                          requests: list[tuple[str | None, str]],
+                          manifest: dict[str, Any] | None = None) -> list[float]:
+    """:func:`validation_threshold` of each (scenario, score) in ``requests``, in order.
+
+    Each validation set is scored once for all of them (scoring is the cost: the pooled
+    scenario None reuses the per-lobby sets' scores, the actor score the trigger's pass).
+
+    Raises:
+        RunError: as :func:`validation_threshold`.
+    """
     run = Path(run)
     manifest = read_manifest(run) if manifest is None else manifest
-    sets, what = _validation_sets(run, manifest, scenario)
-    s_all, y_all = [], []
-    for ds, shards in sets:
-        scores = score_steps(model, ds, shards)
-        idx = sample_index(ds, shards)
-        pairs = np.concatenate([idx.positives, idx.negatives])
-        s_all.append(scores[score][step_rows(scores, pairs)])
-        y_all.append(np.r_[np.ones(len(idx.positives)), np.zeros(len(idx.negatives))])
-    s, y = np.concatenate(s_all), np.concatenate(y_all)
-    if not y.sum():
-        raise RunError(f"{run / MANIFEST}: {what} hold no expert trigger (expected at least "
-                       "one to choose a max-F1 threshold on)")
-    return float(max_f1_threshold(s, y)[0])
+    scored: dict[tuple[str, tuple[int, ...]], tuple[dict[str, np.ndarray], np.ndarray,
+                                                      np.ndarray]] = {}
+    out = []
+    for scenario, score in requests:
+        if score not in SCORES:
+            raise ValueError(f"score: expected one of {SCORES}, got {score!r}")
+        sets, what = _validation_sets(run, manifest, scenario)
+        s_all, y_all = [], []
+        for ds, shards in sets:
+            key = (str(ds.root), tuple(shards))
+            if key not in scored:
+                scores = score_steps(model, ds, shards)
+                idx = sample_index(ds, shards)
+                pairs = np.concatenate([idx.positives, idx.negatives])
+                scored[key] = (scores, step_rows(scores, pairs), np.r_[
+                    np.ones(len(idx.positives)), np.zeros(len(idx.negatives))])
+            scores, rows, labels = scored[key]
+            s_all.append(scores[score][rows])
+            y_all.append(labels)
+        s, y = np.concatenate(s_all), np.concatenate(y_all)
+        if not y.sum():
+            raise RunError(f"{run / MANIFEST}: {what} hold no expert trigger (expected at "
+                           "least one to choose a max-F1 threshold on)")
+        out.append(float(max_f1_threshold(s, y)[0]))
+    return out
 
 
 def threshold_source(run: str | os.PathLike[str], scenario: str | None = None,
