@@ -123,7 +123,11 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
                                "online": [SEEDS[lob]["online"],
                                           SEEDS[lob]["online"] + online_episodes - 1]}
                          for lob in LOBBIES},
-               "wall_seconds": time.perf_counter() - t0, "stage_seconds": stamps}
+               "wall_seconds": time.perf_counter() - t0, "stage_seconds": stamps,
+               # What the whole job took, over the calls that made it (a rerun resumes):
+               "generate_seconds": sum(json.loads((d / "manifest.json").read_text())[
+                   "generation"]["wall_seconds"] for lob in LOBBIES for d in data[lob].values()),
+               "score_seconds": stamps["evaluate offline"] + stamps["user study"]}
     # The same weights and thresholds, with the results in the record.
     export_pretrained(run, export, extra={"results": results},
                       thresholds=pretrained_record(pt)["thresholds"])
@@ -155,9 +159,11 @@ def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
     lines = [
         "# The pretrained TFVT (`policies/weights/tfvt_cpu_v1.pt`)", "",
         f"Made by `{command or 'lobby-sim make-pretrained'}` ({tr['created']}, lobby-sim "
-        f"{tr['lobby_sim_version']}, torch {tr['torch_version']}), in "
-        f"{res['wall_seconds'] / 60:.0f} min on this machine's 2 CPU cores; `make pretrained` "
-        "re-makes it from nothing with the same seeds.", "",
+        f"{tr['lobby_sim_version']}, torch {tr['torch_version']}) on this machine's 2 CPU "
+        f"cores, shared with other work: generating the data {res['generate_seconds'] / 60:.0f}"
+        f" min, training {tr['wall_seconds'] / 60:.0f} min, the last call's scoring (test "
+        f"episodes, user study) {res['score_seconds'] / 60:.0f} min. `make pretrained` re-makes "
+        "it from nothing with the same seeds.", "",
         f"- **Model**: TFVT, cpu preset (d {record['model_config']['d_model']}, "
         f"{record['model_config']['n_blocks']} blocks), D 512 appearance features, N = "
         f"{tr['history']} frames, the robot's self-memory in each token (`LobbyGreeting-v1`); "
