@@ -126,8 +126,7 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
                "wall_seconds": time.perf_counter() - t0, "stage_seconds": stamps,
                # What the whole job took, over the calls that made it (a rerun resumes):
                "generate_seconds": sum(json.loads((d / "manifest.json").read_text())[
-                   "generation"]["wall_seconds"] for lob in LOBBIES for d in data[lob].values()),
-               "score_seconds": stamps["evaluate offline"] + stamps["user study"]}
+                   "generation"]["wall_seconds"] for lob in LOBBIES for d in data[lob].values())}
     # The same weights and thresholds, with the results in the record.
     export_pretrained(run, export, extra={"results": results},
                       thresholds=pretrained_record(pt)["thresholds"])
@@ -161,9 +160,8 @@ def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
         f"Made by `{command or 'lobby-sim make-pretrained'}` ({tr['created']}, lobby-sim "
         f"{tr['lobby_sim_version']}, torch {tr['torch_version']}) on this machine's 2 CPU "
         f"cores, shared with other work: generating the data {res['generate_seconds'] / 60:.0f}"
-        f" min, training {tr['wall_seconds'] / 60:.0f} min, the last call's scoring (test "
-        f"episodes, user study) {res['score_seconds'] / 60:.0f} min. `make pretrained` re-makes "
-        "it from nothing with the same seeds.", "",
+        f" min, training {tr['wall_seconds'] / 60:.0f} min, then the scoring below (a few "
+        "minutes). `make pretrained` re-makes it from nothing with the same seeds.", "",
         f"- **Model**: TFVT, cpu preset (d {record['model_config']['d_model']}, "
         f"{record['model_config']['n_blocks']} blocks), D 512 appearance features, N = "
         f"{tr['history']} frames, the robot's self-memory in each token (`LobbyGreeting-v1`); "
