@@ -91,8 +91,8 @@ class Stages:
     def close(self) -> None:
         """The whole job is done (or stopped)."""
         self.bar.n = self.total
-        self.bar.set_description_str(f"stage {self.total}/{self.total}: done")
-        self.bar.close()
+        self.bar.set_description_str(f"stage {self.total}/{self.total}: done", refresh=False)
+        self.bar.close()  # draws the final state once
 
 
 def _pretrained_available() -> bool:
