@@ -598,11 +598,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _command(sub, "evaluate", cmd_evaluate,
                  "offline metrics (Table I) of a run on test data")
-    p.add_argument("--run", required=True, help="a finished train-bc run directory")
+    p.add_argument("--run", required=True,
+                   help="a finished train-bc run directory, or `pretrained` (the shipped model)")
     p.add_argument("--data", required=True, help="the test dataset directory")
 
     p = _command(sub, "finetune", cmd_finetune, "PPO fine-tuning from a train-bc run")
-    p.add_argument("--run", required=True, help="the train-bc run to start from")
+    p.add_argument("--run", required=True,
+                   help="the train-bc run to start from, or `pretrained` (the shipped model)")
     _scenario_arg(p)
     p.add_argument("--steps", type=int, required=True,
                    help="environment steps (rounded up to whole rollouts of --n-steps x --envs)")
@@ -636,7 +638,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "evaluate-online", cmd_evaluate_online,
                  "simulated user study of policies")
     p.add_argument("--policy", nargs="+", required=True,
-                   help="expert, reactive, random, or run directories")
+                   help="expert, reactive, random, pretrained (the shipped TFVT), or run "
+                        "directories")
     _scenario_arg(p)
     p.add_argument("--episodes", type=int, default=20, help="episodes per policy")
     p.add_argument("--seed", type=int, default=50_000, help="first episode seed (held out)")
@@ -693,7 +696,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _command(sub, "visualize", cmd_visualize, "record a policy in the lobby to rerun (.rrd)")
     _scenario_arg(p)
-    p.add_argument("--policy", default="expert", help="expert, reactive, random or a run dir")
+    p.add_argument("--policy", default="expert",
+                   help="expert, reactive, random, pretrained (the shipped TFVT) or a run dir")
     p.add_argument("--seconds", type=float, default=60.0, help="simulated time [s]")
     p.add_argument("--seed", type=int, default=0, help="episode seed")
     p.add_argument("--out", default="lobby.rrd",
