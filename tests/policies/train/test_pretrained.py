@@ -115,3 +115,14 @@ def test_the_shipped_model_serves_more_visitors_than_the_reactive_policy():
     assert tfvt["success"][0] > reactive["success"][0]
     assert tfvt["annoyance"][0] < 0.2
     assert np.isfinite(tfvt["reward"][0])
+
+
+@shipped
+def test_finetune_starts_from_the_shipped_model(tmp_path):
+    from policies.train.finetune import finetune
+
+    m = finetune(PRETRAINED, "a_lobby", 32, 1, tmp_path / "ft", n_steps=32, batch_size=32,
+                 n_epochs=1, checkpoint_every=32, progress=False)
+    assert m["steps"] == 32
+    assert m["trigger_threshold"] == pretrained_record()["thresholds"]["a_lobby"]
+    assert (tmp_path / "ft" / "tfvt_finetuned.pt").is_file()
