@@ -63,6 +63,7 @@ METHODS: dict[str, dict[str, Any]] = {
     "w/o Pos. Emb.": {"ablate": ["position"], "history": 10},
     "w/o Cls. Emb.": {"ablate": ["class"], "history": 10},
     "single-frame TFVT": {"ablate": [], "history": 1},
+    "token-GRU (no attention)": {"ablate": [], "history": 10, "encoder": "token_gru"},
 }
 """The TFVT variants of the table (the video baseline is trained separately).
 
@@ -70,7 +71,9 @@ METHODS: dict[str, dict[str, Any]] = {
 the action term against the expert's choice among equivalent actions. ``paper's setting`` is
 the paper's: its tokens only (no self-memory) and one-hot action labels, as a human-labelled
 dataset has them. The ablations (w/o v, w/o Pos. Emb., w/o Cls. Emb., single frame) leave one
-part out of *ours*."""
+part out of *ours*. ``token-GRU (no attention)`` replaces ours' transformer by a per-token MLP,
+a max-pool per frame and a GRU over the frames (same tokens, heads and loss): does attention
+across tokens and frames earn its cost?"""
 
 ROW_NOTES = (
     "Rows: **TFVT-HRI** is ours: the paper's model with the robot's self-memory of its own "
@@ -79,7 +82,9 @@ ROW_NOTES = (
     "human-labelled dataset has). **w/o self-memory** is the same without the self-memory "
     "(the paper's tokens). **paper's setting** is the paper's: its tokens and one-hot action "
     "labels; compare it with the paper's TFVT-HRI rows. The ablations leave one part out of "
-    "ours. Modes: *actor_only* is the paper's (the actor's top-5 sampled pick, NULL included, "
+    "ours. **token-GRU (no attention)** is ours with the transformer replaced by a per-token "
+    "MLP, a max-pool per frame and a GRU over the frames (same tokens, heads and loss). "
+    "Modes: *actor_only* is the paper's (the actor's top-5 sampled pick, NULL included, "
     "is the trigger); *actor_calibrated* initiates iff 1 - p̂(NULL) >= H_a, H_a chosen at max "
     "F1 on the validation episodes like the trigger threshold H (ours: the actor trained at 1:4 "
     "negatives and tested at ~1:60 over-fires without it).")
@@ -239,6 +244,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
             train_run(train_dirs, run, ablate=spec["ablate"], history=spec["history"],
                       epochs=sc.epochs, seed=seed, progress=progress, resume=run.exists(),
                       action_targets=spec.get("action_targets", "expert"),
+                      encoder=spec.get("encoder", "transformer"),
                       command=f"table1 --scale {scale}")
         timings[f"train {method}"] = time.perf_counter() - t
         details[method] = {}

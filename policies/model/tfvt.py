@@ -85,6 +85,13 @@ def _grid_size(box_emb_dim: int) -> int | None:
     return g if g >= 2 and 2 * g * g == box_emb_dim else None
 
 
+ENCODERS = ("transformer", "token_gru")
+"""What turns the visual tokens into the scene vector and the per-target outputs:
+``transformer`` is TFVT's (eqs. 3-4); ``token_gru`` is the attention-free baseline of Table I
+(each token through its own MLP, max-pooled per frame, a GRU over the frames; the same tokens,
+heads and loss), which asks whether attention across tokens and frames earns its cost."""
+
+
 @dataclass(frozen=True)
 class TFVTConfig:
     """Hyper-parameters of the TFVT model.
@@ -125,6 +132,9 @@ class TFVTConfig:
             of the robot's last action start), 4 values in [0, 1] appended to eq. 1's token
             before the projection. Off (the paper's token) by default; the Table I row
             "w/o self-memory" is this switch off on the same data.
+        encoder: :data:`ENCODERS`: ``transformer`` (TFVT) or ``token_gru`` (the attention-free
+            baseline; ``n_blocks``, ``n_heads`` and the attention settings are then unused,
+            ``ffn_dim`` is its per-token MLP's hidden width).
     """
 
     feature_dim: int = 512
@@ -147,8 +157,11 @@ class TFVTConfig:
     use_position: bool = True
     use_class: bool = True
     use_self_memory: bool = False
+    encoder: str = "transformer"
 
     def __post_init__(self) -> None:
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model {self.d_model} is not divisible by n_heads {self.n_heads}")
         if _grid_size(self.box_emb_dim) is None:
@@ -446,7 +459,16 @@ class TFVT(nn.Module):
         self.frame_emb = nn.Parameter(torch.randn(c.history, d) * 0.02)
         self.blocks = nn.ModuleList(
             _PostLNBlock(d, c.n_heads, c.ffn_dim, c.dropout, eps=1e-6,
-                         attention_dropout=c.attention_dropout) for _ in range(c.n_blocks))
+                         attention_dropout=c.attention_dropout)
+            for _ in range(c.n_blocks if c.encoder == "transformer" else 0))
+        if c.encoder == "token_gru":
+            # Deep sets per frame, then recurrence over frames (causal by construction).
+            self.token_mlp = nn.Sequential(nn.Linear(d, c.ffn_dim), nn.GELU(),
+                                           nn.Linear(c.ffn_dim, d))
+            self.token_norm = nn.LayerNorm(d, eps=1e-6)
+            self.empty_frame = nn.Parameter(torch.zeros(d))
+            self.frame_gru = nn.GRU(d, d, batch_first=True)
+            self.target_context = nn.Linear(d, d)
         # o when the latest frame holds no valid token: finite and learned.
         self.empty_pool = nn.Parameter(torch.zeros(d))
         self.trigger_head = nn.Linear(d, 1)
@@ -590,6 +612,8 @@ class TFVT(nn.Module):
 
         # Relative frame ids: frame n of an N-frame window gets E[n + history - N] (0-based), so
         # the latest frame always gets the last embedding, even for a shorter window.
+        if c.encoder == "token_gru":
+            return self._encode_token_gru(x, lay, mask, classes, bsz, n_frames, n_slots)
         fe = self.frame_emb.index_select(0, lay.frame + (c.history - n_frames))  # (n, d)
         masks = [attention_masks(g) for g in lay.groups]
 
@@ -619,6 +643,41 @@ class TFVT(nn.Module):
             tokens = x.new_zeros(bsz * n_frames * n_slots, c.d_model).index_copy_(
                 0, lay.src, x * valid).view(bsz, n_frames, n_slots, c.d_model)
         return SceneEncoding(pooled, slot_outputs, slot_valid, target_mask, tokens)
+
+    def _encode_token_gru(self, x: Tensor, lay: GroupedLayout, mask: Tensor, classes: Tensor,
+                          bsz: int, n_frames: int, n_slots: int) -> SceneEncoding:
+        """The ``token_gru`` encoder on the projected active tokens ``x`` (n, d).
+
+        Each token: h = LN(x + MLP(x)); each frame: the max over its valid tokens' h (a learned
+        vector for a frame without any); the frames in order through a GRU, whose last output
+        is the scene vector. A latest-frame token's target output is h + W·scene, so whom to
+        address depends on the token and on the scene, as TFVT's attended token does.
+        """
+        d = self.config.d_model
+        dev = x.device
+        h = self.token_norm(x + self.token_mlp(x))
+        valid = lay.valid
+        neg = torch.finfo(h.dtype).min
+        frame_of = torch.div(lay.src, n_slots, rounding_mode="floor")  # b * N + n
+        grid = h.new_full((bsz * n_frames, d), neg).scatter_reduce_(
+            0, frame_of.unsqueeze(-1).expand(-1, d), h.masked_fill(~valid.unsqueeze(-1), neg),
+            reduce="amax")
+        has_token = torch.zeros(bsz * n_frames, dtype=torch.bool, device=dev).index_fill_(
+            0, frame_of[valid], True)
+        frames = torch.where(has_token.unsqueeze(-1), grid, self.empty_frame.expand_as(grid))
+        out, _ = self.frame_gru(frames.view(bsz, n_frames, d))
+        pooled = out[:, -1]
+        # The latest frame's tokens by slot, with the scene as context.
+        latest = valid & (frame_of % n_frames == n_frames - 1)
+        sample = torch.div(lay.src[latest], n_frames * n_slots, rounding_mode="floor")
+        where = sample * n_slots + lay.src[latest] % n_slots
+        ctx = self.target_context(pooled).index_select(0, sample)
+        slot_outputs = h.new_zeros(bsz * n_slots, d).index_copy_(
+            0, where, h[latest] + ctx).view(bsz, n_slots, d)
+        slot_valid = torch.zeros(bsz * n_slots, dtype=torch.bool, device=dev).index_fill_(
+            0, where, True).view(bsz, n_slots)
+        target_mask = mask[:, -1] & (classes[:, -1] == 1)
+        return SceneEncoding(pooled, slot_outputs, slot_valid, target_mask, None)
 
     def _latest_frame(self, h_last: Tensor, lay: Layout, n_slots: int
                       ) -> tuple[Tensor, Tensor, Tensor]:

@@ -110,7 +110,7 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
               visual_dropout: float | None = None, visual_scale: float | None = None,
               action_targets: str = "expert", overwrite: bool = False,
               in_progress: bool = False, max_episodes: int | None = None,
-              processes: int | None = None) -> dict[str, Any]:
+              processes: int | None = None, encoder: str = "transformer") -> dict[str, Any]:
     """Behaviour-clone TFVT on the union of ``data`` directories; return the manifest.
 
     ``out`` must be missing or empty unless ``resume`` (continue from ``out/last.pt``) or
@@ -131,6 +131,9 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
     ``processes``: data-parallel training processes (:attr:`BCConfig.processes`); None = two
     where two cores are free to use and the run is large enough to gain
     (:data:`PARALLEL_MIN_SAMPLES`), else one.
+
+    ``encoder``: :data:`policies.model.tfvt.ENCODERS` (``token_gru``: the attention-free
+    baseline of Table I, same tokens, heads and loss).
 
     ``max_episodes``: use only the first ``max_episodes`` episodes (by seed) of each dataset,
     split by :func:`nested_split` (not :func:`envs.dataset.split_by_seed`), so that runs with
@@ -189,6 +192,7 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
                            "--self-memory) and some do not; train on one kind")
     changes = {k: v for k, v in (("dropout", dropout), ("visual_dropout", visual_dropout),
                                  ("visual_scale", visual_scale)) if v is not None}
+    changes["encoder"] = encoder
     model = build_model(preset, dims.pop(), history, ablate, library,
                         self_memory=memory.pop(), **changes)
     if processes is None:
