@@ -1,4 +1,5 @@
-"""Fixtures shared by the test packages: one local Ray cluster per session, a tiny BC run."""
+"""Fixtures shared by the test packages: one local Ray cluster per session, a tiny BC run,
+one torch thread for tests of tiny models."""
 
 from __future__ import annotations
 
@@ -33,3 +34,16 @@ def tiny_bc_run(tmp_path_factory):
     train_run([root / "data"], root / "bc", epochs=1, batch_size=8, val_fraction=0.5,
               progress=False)
     return root / "bc"
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Torch on one thread for the test: at tiny sizes a second thread only adds
+    synchronisation, badly so on a busy 2-core machine. Modules of tiny models use it with
+    ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

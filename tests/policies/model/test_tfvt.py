@@ -27,13 +27,7 @@ TINY = TFVTConfig(feature_dim=D, d_model=16, n_heads=2, ffn_dim=32, n_blocks=2, 
 MODES = ("none", "slots", "pack")
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Tiny models: a second thread only adds synchronisation, and the machine is shared.
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def action_table(k: int = K, seed: int = 0):

@@ -17,12 +17,7 @@ GRU = TFVTConfig(feature_dim=D, d_model=16, n_heads=2, ffn_dim=32, n_blocks=2, h
                  encoder="token_gru")
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make_model(seed: int = 0) -> TFVT:

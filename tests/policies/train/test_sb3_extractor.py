@@ -20,13 +20,7 @@ from policies.train.sb3_extractor import FRAME_MODES, TokenFeaturesExtractor
 SMALL = {"sensor.feature_dim": 16, "arrivals.rate_per_minute": 20.0}
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    # Small ops: a second thread only adds synchronisation, badly so on a busy 2-core machine.
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def observations(env_id: str, steps: int = 30, seed: int = 0):
