@@ -10,7 +10,7 @@ import numpy as np
 
 import envs  # noqa: F401
 from lobby_sim.reactive import ReactivePolicy
-from policies.train.pretrained import PRETRAINED, resolve_run
+from policies.train.pretrained import resolve_run
 
 Policy = Callable[[Any, dict], np.ndarray]
 """(env, info) -> env action."""
@@ -18,9 +18,6 @@ Policy = Callable[[Any, dict], np.ndarray]
 
 BUILTIN = ("expert", "reactive", "random")
 """Policies without a model; a run directory or ``pretrained`` (:data:`PRETRAINED`) has one."""
-
-NAMES = (*BUILTIN, PRETRAINED)
-"""Every policy name that is not a path."""
 
 
 INFERENCE_THREADS = 1

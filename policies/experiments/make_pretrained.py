@@ -127,10 +127,9 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
                # What the whole job took, over the calls that made it (a rerun resumes):
                "generate_seconds": sum(json.loads((d / "manifest.json").read_text())[
                    "generation"]["wall_seconds"] for lob in LOBBIES for d in data[lob].values())}
-    # The same weights and thresholds, with the results in the record.
-    export_pretrained(run, export, extra={"results": results},
-                      thresholds=pretrained_record(pt)["thresholds"])
-    save_text(out / "pretrained.md", report(pretrained_record(pt), tables, command))
+    record = {**pretrained_record(pt), "results": results}  # the weights file stays as it is
+    save_json(pt.with_suffix(".json"), record)
+    save_text(out / "pretrained.md", report(record, tables, command))
     if install:
         WEIGHTS_DIR.mkdir(exist_ok=True)
         for suffix in (".pt", ".json"):

@@ -122,14 +122,13 @@ def threshold_keys(scenarios: tuple[str, ...] = SCENARIOS) -> list[tuple[str, st
 
 
 def export_pretrained(run: str | os.PathLike[str], dest: str | os.PathLike[str],
-                      name: str = WEIGHTS_NAME, extra: dict[str, Any] | None = None,
-                      thresholds: dict[str, float] | None = None) -> Path:
+                      name: str = WEIGHTS_NAME, extra: dict[str, Any] | None = None
+                      ) -> Path:
     """Write a BC run's model as pretrained files ``dest/name.pt`` and ``dest/name.json``.
 
     The weights are rounded to float16 first, and the thresholds are chosen for the rounded
     model on the run's validation episodes (so they are the shipped model's own). ``extra``
-    goes into the record (e.g. results); ``thresholds`` (an earlier export's record of the same
-    run) skips choosing them again. Returns the weights file's path.
+    goes into the record (e.g. results). Returns the weights file's path.
 
     Raises:
         RunError: ``run`` is no finished BC run, or its validation data cannot be found.
@@ -146,11 +145,9 @@ def export_pretrained(run: str | os.PathLike[str], dest: str | os.PathLike[str],
     weights = {k: (v.half() if v.is_floating_point() else v.clone())
                for k, v in trained.state_dict().items() if k not in LIBRARY_TENSORS}
     model = _model_from(trained.config.to_dict(), weights)
-    if thresholds is None:
-        keys = threshold_keys()
-        chosen = validation_thresholds(model, run, [(sc, score) for _, sc, score in keys],
-                                       manifest)
-        thresholds = {key: t for (key, _, _), t in zip(keys, chosen)}
+    keys = threshold_keys()
+    chosen = validation_thresholds(model, run, [(sc, score) for _, sc, score in keys], manifest)
+    thresholds = {key: t for (key, _, _), t in zip(keys, chosen)}
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
     pt = dest / f"{name}.pt"
