@@ -7,6 +7,11 @@ Ids: ``LobbyGreeting-v0`` (kwargs ``scenario``, ``history``, ``render_mode``, ``
 the robot's own interaction state (``addressed``, ``robot``; see :class:`LobbyGreetingEnv`).
 Their entry point is :func:`envs.lobby_env.make_env`, which returns a :class:`LobbyGreetingEnv`.
 
+Vector envs: ``gym.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")`` is
+:class:`envs.vector.LobbyVectorEnv`, B lobbies in one process (``processes=P``: over P worker
+processes with shared-memory observations, :mod:`envs.vector_processes`); "sync" and "async"
+work as for any id.
+
 Episode length: ``gym.make(id).spec.max_episode_steps`` is the env's own length in steps,
 :func:`episode_steps` of its scenario (every preset: 60 s at 4 Hz = 240, also
 :data:`DEFAULT_EPISODE_STEPS`). The env truncates itself; the ids register no ``TimeLimit``,
@@ -22,6 +27,7 @@ import warnings
 from gymnasium.envs.registration import register, registry
 
 from envs.lobby_env import LobbyGreetingEnv, episode_steps
+from envs.vector import LobbyVectorEnv
 from lobby_sim.config import load_scenario
 
 PRESET_IDS: dict[str, str] = {
@@ -54,7 +60,8 @@ def _register() -> None:
         kwargs: dict = {"scenario": scenario}
         if env_id in SELF_MEMORY_IDS:
             kwargs["self_memory"] = True
-        register(id=env_id, entry_point="envs.lobby_env:make_env", kwargs=kwargs)
+        register(id=env_id, entry_point="envs.lobby_env:make_env",
+                 vector_entry_point="envs.vector:make_vector_env", kwargs=kwargs)
 
 
 _register()
@@ -64,4 +71,4 @@ _register()
 warnings.filterwarnings("ignore", message=r".*LobbyGreeting-(ALobby-|BLobby-)?v0 is out of date")
 
 __all__ = ["DEFAULT_EPISODE_STEPS", "ENV_IDS", "PRESET_IDS", "SELF_MEMORY_IDS",
-           "LobbyGreetingEnv", "episode_steps"]
+           "LobbyGreetingEnv", "LobbyVectorEnv", "episode_steps"]

@@ -23,6 +23,9 @@ from lobby_sim.snapshot import CLASS_NAMES, CLASS_PERSON, WorldSnapshot
 from lobby_sim.tokens import TokenFrame, VisualTokenSensor
 from lobby_sim.world import World
 
+FEATURE_DTYPES: tuple[str, ...] = ("float32", "float16")
+"""Dtypes the ``features`` observation can have (``features_dtype``; float16 halves its size)."""
+
 WARMUP_SECONDS = 20.0
 """Simulated before the first observation, so the lobby is lived in at the start [s]."""
 
@@ -125,7 +128,14 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
     applied to a scenario given in ``reset(options={"config": ...})``),
     ``actions`` (path of an action-library CSV, or an ActionLibrary; default: the shipped one),
     ``warmup`` [s], ``self_memory`` (add the ``addressed`` and ``robot`` keys; default False,
-    True in the v1 ids).
+    True in the v1 ids), ``features_dtype`` ("float32", or "float16": half the bytes to copy and
+    send, the precision the datasets store anyway).
+
+    ## Vector envs
+    ``gym.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")`` gives
+    :class:`envs.vector.LobbyVectorEnv`: B lobbies stepped in one process (``processes=2``
+    spreads them over worker processes with shared-memory observations). Lobby i of
+    ``reset(seed=s)`` is this env reset with ``seed=s + i``.
 
     ``info``: ``expert_action`` (the scripted expert's label for this observation, in the
     action format), ``rewards``, ``token_person_ids`` / ``token_owner_ids`` (M,) (-1 = none),
@@ -186,6 +196,7 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         actions: str | os.PathLike[str] | ActionLibrary | None = None,
         warmup: float = WARMUP_SECONDS,
         self_memory: bool = False,
+        features_dtype: str = "float32",
     ):
         if not isinstance(history, int) or history < 1:
             raise ValueError(f"history: expected a positive number of frames, got {history!r}")
@@ -193,6 +204,10 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         if not isinstance(self_memory, bool):
             raise ValueError(f"self_memory: expected True or False, got {self_memory!r}")
         self.self_memory = self_memory
+        if features_dtype not in FEATURE_DTYPES:
+            raise ValueError(f"features_dtype: expected one of {list(FEATURE_DTYPES)}, got"
+                             f" {features_dtype!r}")
+        self.features_dtype = np.dtype(features_dtype)
         if overrides is not None and not isinstance(overrides, Mapping):
             raise ValueError("overrides: expected a mapping of dotted field -> value, e.g."
                              f" {{'sensor.feature_dim': 64}}, got a {type(overrides).__name__}")
@@ -231,12 +246,16 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         Returns:
             ``(observation, info)``; ``info["executed_action"]["id"]`` is 0.
         """
+        self._start_episode(seed, options)
+        obs = self._obs()
+        return obs, self._info(obs)
+
+    def _start_episode(self, seed: int | None, options: Mapping[str, Any] | None) -> None:
+        """:meth:`reset` without building the observation and info (see :meth:`_advance`)."""
         super().reset(seed=seed)
         if options:
             self._apply_options(options)
         self._reset_world()
-        obs = self._obs()
-        return obs, self._info(obs)
 
     def step(self, action: ActionArray) -> StepReturn:
         """Start (or not) an action, advance 0.25 s, and observe.
@@ -247,6 +266,19 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         Returns:
             ``(observation, reward, terminated, truncated, info)``.
         """
+        reward, terminated, truncated = self._advance(action)
+        obs = self._obs()
+        return obs, reward, terminated, truncated, self._info(obs, action)
+
+    def _advance(self, action: ActionArray) -> tuple[float, bool, bool]:
+        """:meth:`step` without building the observation and info: act, simulate, observe.
+
+        The vector env (:mod:`envs.vector`) calls this and writes the observation straight into
+        its batch with :meth:`_write_obs`, so a step copies the frames once, not twice.
+
+        Returns:
+            ``(reward, terminated, truncated)`` of the step.
+        """
         if self.world is None:
             raise RuntimeError("step() called before reset()")
         action_id, target_slots = self._validate(action)
@@ -255,16 +287,14 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
             self.world.step(self._dt)
         self._missed = self._departures()
         self._observe()
-        obs = self._obs()
-        return (obs, self._reward(action), self._is_terminated(), self._is_truncated(),
-                self._info(obs, action))
+        return self._reward(action), self._is_terminated(), self._is_truncated()
 
     # ---------------------------------------------------------------------------------
     def _spaces(self, cfg: ScenarioConfig) -> tuple[spaces.Dict, spaces.MultiDiscrete]:
         """The observation and action spaces of ``cfg`` with this env's history and library."""
         n, m, d = self.history, cfg.sensor.max_tokens, cfg.sensor.feature_dim
         obs = spaces.Dict({
-            "features": spaces.Box(-np.inf, np.inf, (n, m, d), np.float32),
+            "features": spaces.Box(-np.inf, np.inf, (n, m, d), self.features_dtype),
             "boxes": spaces.Box(0.0, 1.0, (n, m, 4), np.float32),
             "classes": spaces.Box(0, len(CLASS_NAMES) - 1, (n, m), np.int64),
             "mask": spaces.Box(0, 1, (n, m), np.int8),
@@ -315,7 +345,7 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         self.expert = ScriptedExpert(self.library, expert_rng, self.cfg.sensor.max_tokens)
         sen = self.cfg.sensor
         n, m, d = self.history, sen.max_tokens, sen.feature_dim
-        self._features = np.zeros((n, m, d), np.float32)
+        self._features = np.zeros((n, m, d), self.features_dtype)
         self._boxes = np.zeros((n, m, 4), np.float32)
         self._classes = np.zeros((n, m), np.int64)
         self._mask = np.zeros((n, m), np.int8)
@@ -453,16 +483,31 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         self._track_visitors(snap)
         self.expert_action = self.expert.act(snap, frame.person_ids, frame.classes)
 
+    def _rings(self) -> dict[str, np.ndarray]:
+        """The frame ring buffers by observation key (slot ``self._head`` is the oldest)."""
+        rings = {"features": self._features, "boxes": self._boxes, "classes": self._classes,
+                 "mask": self._mask}
+        if self.self_memory:
+            rings["addressed"] = self._addressed
+            rings["robot"] = self._robot
+        return rings
+
     def _obs(self) -> ObsDict:
         o = self._order  # np.take copies: the caller may keep the observation
-        obs = {"features": np.take(self._features, o, axis=0),
-               "boxes": np.take(self._boxes, o, axis=0),
-               "classes": np.take(self._classes, o, axis=0),
-               "mask": np.take(self._mask, o, axis=0)}
-        if self.self_memory:
-            obs["addressed"] = np.take(self._addressed, o, axis=0)
-            obs["robot"] = np.take(self._robot, o, axis=0)
-        return obs
+        return {k: np.take(ring, o, axis=0) for k, ring in self._rings().items()}
+
+    def _write_obs(self, out: Mapping[str, np.ndarray], row: int) -> None:
+        """Write the observation into row ``row`` of the batch arrays ``out`` (oldest first).
+
+        Two slice copies per key (the ring's two halves), no temporary: what
+        :meth:`_obs` returns, without allocating it.
+        """
+        h = self._head
+        cut = self.history - h
+        for k, ring in self._rings().items():
+            dst = out[k][row]
+            dst[:cut] = ring[h:]
+            dst[cut:] = ring[:h]
 
     # ---------------------------------------------------------------------------------
     # visitor bookkeeping for the online metrics (success, annoyance, latency)

@@ -353,7 +353,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
                  action_sampling=args.action_sampling, trainable=args.trainable,
                  gamma=args.gamma, gae_lambda=args.gae_lambda, overwrite=args.overwrite,
                  command=_command_line(args), ray=args.ray, envs_per_actor=args.envs_per_actor,
-                 tensorboard=args.tensorboard)
+                 tensorboard=args.tensorboard, vec_env=args.vec_env)
     print(f"{args.out}: {m['steps']} steps in {m['wall_seconds']:.0f} s "
           f"({m['steps_per_second']:.1f} steps/s)")
     return 0
@@ -632,6 +632,10 @@ def build_parser() -> argparse.ArgumentParser:
     _run_folder_args(p, "continue the run in --out from its latest checkpoint")
     _ray_arg(p, "collect rollouts on Ray actors (the learner stays here)")
     p.add_argument("--envs-per-actor", type=int, default=1, help="envs each Ray actor steps")
+    p.add_argument("--vec-env", choices=("native", "subproc"), default="native",
+                   help="how the --envs lobbies step without Ray: native (one worker process "
+                        "per core, shared-memory observations) or SB3's SubprocVecEnv (one "
+                        "process per env); the same transitions either way")
     p.add_argument("--tensorboard", action="store_true",
                    help="also log to TensorBoard in OUT/tensorboard (the tensorboard extra)")
 

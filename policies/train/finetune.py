@@ -2,7 +2,8 @@
 
 ``finetune`` starts PPO from a ``train-bc`` run: the policy is
 :class:`policies.train.ppo_policy.TFVTActorCriticPolicy` loaded with the run's ``best.pt``
-unchanged, trained on the simulated responses (the env's reward) in ``SubprocVecEnv`` workers,
+unchanged, trained on the simulated responses (the env's reward) in the lobby vector env's
+worker processes (or SB3's ``SubprocVecEnv``, or Ray actors: :func:`make_vec`),
 optionally kept near the BC policy by a BC term (:class:`policies.train.ppo_callbacks.BCAnchor`).
 The run directory holds SB3 checkpoints (``--resume`` continues from the latest),
 ``progress.csv`` (SB3's CSV logger; with ``tensorboard`` also TensorBoard event files in
@@ -76,16 +77,40 @@ def _worker_env(**kwargs: Any):
     return gym.make(kwargs.pop("env_id"), render_mode="rgb_array", **kwargs)
 
 
-def make_vec(scenario: str, n_envs: int, seed: int, overrides: dict[str, Any],
-             ray: str | None = None, envs_per_actor: int = 1, self_memory: bool = False):
-    """SB3 vector env of the lobby (subprocesses when ``n_envs > 1``; Ray actors with ``ray``).
+VEC_ENVS: tuple[str, ...] = ("native", "subproc")
+"""How :func:`make_vec` runs the lobbies: the native vector env over worker processes with
+shared-memory observations (:mod:`policies.train.sb3_vec_env`), or one SB3 ``SubprocVecEnv``
+process per env (observations pickled). Both give the same transitions on the same seed."""
 
-    With ``ray`` (a Ray address, ``"local"`` to start a local cluster) the envs run in
+
+def native_processes(n_envs: int) -> int:
+    """Worker processes of the native vector env for ``n_envs`` lobbies: one per core, <= n."""
+    return max(1, min(n_envs, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                      else os.cpu_count() or 1))
+
+
+def make_vec(scenario: str, n_envs: int, seed: int, overrides: dict[str, Any],
+             ray: str | None = None, envs_per_actor: int = 1, self_memory: bool = False,
+             vec_env: str = "native"):
+    """SB3 vector env of the lobby: ``vec_env`` "native" or "subproc"; Ray actors with ``ray``.
+
+    "native" (:data:`VEC_ENVS`): the ``n_envs`` lobbies over one worker process per core
+    (:func:`native_processes`), observations in shared memory; "subproc": SB3's
+    ``SubprocVecEnv`` (one process per env when ``n_envs > 1``). With ``ray`` (a Ray address,
+    ``"local"`` to start a local cluster) the envs run in
     :class:`policies.train.ray_vec_env.RayVecEnv` actors, ``envs_per_actor`` each.
     ``self_memory``: ``LobbyGreeting-v1`` (the robot's self-memory in the observation), for a
     model that reads it; else v0.
     """
+    if vec_env not in VEC_ENVS:
+        raise ValueError(f"vec_env: expected one of {list(VEC_ENVS)}, got {vec_env!r}")
     version = "v1" if self_memory else "v0"
+    if ray is None and vec_env == "native":
+        from policies.train.sb3_vec_env import make_lobby_vec_env
+
+        return make_lobby_vec_env(f"LobbyGreeting-{version}", n_envs, seed,
+                                  processes=native_processes(n_envs), scenario=scenario,
+                                  overrides=overrides, render_mode="rgb_array")
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
@@ -128,7 +153,8 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
              command: str = "", trigger_temperature: float = 0.5,
              action_sampling: str = "category", trainable: str = "heads", gamma: float = 0.98,
              gae_lambda: float = 0.9, overwrite: bool = False, ray: str | None = None,
-             envs_per_actor: int = 1, tensorboard: bool = False) -> dict[str, Any]:
+             envs_per_actor: int = 1, tensorboard: bool = False,
+             vec_env: str = "native") -> dict[str, Any]:
     """PPO fine-tuning from a BC run; returns the manifest (see the module docstring).
 
     The policy acts at the BC run's operating point H (its max-F1 threshold on validation
@@ -140,7 +166,9 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     leaving ungreeted both fall inside). ``out`` must be missing or empty unless ``resume`` or
     ``overwrite`` (clear it first). With ``ray`` (a Ray address, ``"local"`` for a local
     cluster) the ``n_envs`` envs step in Ray actors, ``envs_per_actor`` each
-    (:mod:`policies.train.ray_vec_env`); the learner stays in this process.
+    (:mod:`policies.train.ray_vec_env`); the learner stays in this process. Without it,
+    ``vec_env`` (:data:`VEC_ENVS`) says how they step: "native", the lobby vector env over one
+    worker process per core (:mod:`policies.train.sb3_vec_env`), or SB3's ``SubprocVecEnv``.
     """
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import Logger, make_output_format
@@ -175,7 +203,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     overrides = {**(overrides or {}), "sensor.feature_dim": init_config.feature_dim}
     set_random_seed(seed)
     vec = make_vec(scenario, n_envs, seed, overrides, ray, envs_per_actor,
-                   self_memory=init_config.use_self_memory)
+                   self_memory=init_config.use_self_memory, vec_env=vec_env)
     ckpt_dir = out / "checkpoints"
     latest = _latest_checkpoint(ckpt_dir) if resume else None
     if latest is not None:
@@ -231,7 +259,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
         "steps": int(model.num_timesteps), "steps_requested": steps, "envs": n_envs,
         "seed": seed,
         "rollouts": ({"ray": ray, "envs_per_actor": envs_per_actor} if ray is not None
-                     else {"ray": None}),
+                     else {"ray": None, "vec_env": vec_env}),
         "ppo": {"n_steps": n_steps, "batch_size": batch_size, "n_epochs": n_epochs, "lr": lr,
                 "ent_coef": ent_coef, "clip_range": clip_range, "bc_coef": bc_coef,
                 "trigger_temperature": trigger_temperature, "action_sampling": action_sampling,

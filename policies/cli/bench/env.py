@@ -1,8 +1,10 @@
 """Env benchmark: policy steps per second with random actions (D 512, history 10).
 
-At 10/30/100 pedestrians: a single process, ``gymnasium.make_vec`` with 2 async workers, and,
-in the same run, PySocialForce (the optional ``bench`` extra) stepping the same number of
-pedestrians for the same simulated time. Also dataset generation with expert labels.
+At 10/30/100 pedestrians, in one run: the single env in one process, ``gymnasium.make_vec``
+with 2 async workers (Gymnasium's own, observations pickled through pipes), the native vector
+env (:mod:`envs.vector`) with B lobbies in one process, the same B over 2 worker processes with
+shared-memory observations, and PySocialForce (the optional ``bench`` extra) stepping the same
+number of pedestrians for the same simulated time. Also dataset generation with expert labels.
 
 Run: ``lobby-sim bench env`` (or ``python benchmarks/bench_env.py`` from a checkout).
 """
@@ -18,7 +20,11 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+import envs  # noqa: F401  (registers the ids)
 from policies.cli.bench.common import baseline_ops_per_second, best_rate
+
+MAX_LOBBY_PEDESTRIANS = 3200
+"""Batches are measured while B x pedestrians stays at most this (their resets take minutes)."""
 
 
 def env_kwargs(n: int) -> dict:
@@ -46,19 +52,35 @@ def single(n: int, seconds: float) -> tuple[float, float]:
 
 
 def vectorised(n: int, seconds: float, workers: int = 2) -> float:
+    """Steps/s of ``gymnasium.make_vec`` with ``workers`` async workers (shared memory on)."""
     vec = gym.make_vec("LobbyGreeting-v0", num_envs=workers, vectorization_mode="async",
                        vector_kwargs={"shared_memory": True}, **env_kwargs(n))
-    vec.reset(seed=0)
-    vec.action_space.seed(0)
-
-    def work() -> int:
-        for _ in range(5):
-            vec.step(vec.action_space.sample())  # autoreset handles truncation
-        return 5 * workers
-
-    rate = best_rate(work, seconds)
+    rate = _vector_rate(vec, seconds)
     vec.close()
     return rate
+
+
+def batched(n: int, num_envs: int, seconds: float, processes: int = 1) -> float:
+    """Lobby-steps/s of the native vector env: ``num_envs`` lobbies over ``processes``."""
+    vec = gym.make_vec("LobbyGreeting-v0", num_envs=num_envs,
+                       vectorization_mode="vector_entry_point", processes=processes,
+                       copy=False, **env_kwargs(n))
+    rate = _vector_rate(vec, seconds)
+    vec.close()
+    return rate
+
+
+def _vector_rate(vec, seconds: float) -> float:
+    vec.reset(seed=0)
+    vec.action_space.seed(0)
+    actions = [vec.action_space.sample() for _ in range(8)]
+
+    def work() -> int:
+        for a in actions:
+            vec.step(a)  # autoreset handles truncation
+        return len(actions) * vec.num_envs
+
+    return best_rate(work, seconds)
 
 
 def pysocialforce(n: int, sim_seconds: float) -> tuple[float, float] | None:
@@ -95,31 +117,43 @@ def generation_rate(episodes: int = 2) -> float:
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--counts", type=int, nargs="+", default=[10, 30, 100])
+    ap.add_argument("--batches", type=int, nargs="+", default=[8, 32, 128],
+                    help="B of the native vector env (measured while B x pedestrians <= "
+                         f"{MAX_LOBBY_PEDESTRIANS})")
     ap.add_argument("--seconds", type=float, default=1.5)
-    ap.add_argument("--no-vec", action="store_true", help="skip the 2-worker measurement")
+    ap.add_argument("--no-vec", action="store_true", help="skip the 2-worker async make_vec")
     args = ap.parse_args(argv)
     base = baseline_ops_per_second()
     rows = []
     for n in args.counts:
         rate, present = single(n, args.seconds)
         vec = None if args.no_vec else vectorised(n, args.seconds)
+        sizes = [b for b in args.batches if b * n <= MAX_LOBBY_PEDESTRIANS] or [
+            min(args.batches)]
+        batch = {b: batched(n, b, args.seconds) for b in sizes}
+        procs = batched(n, sizes[-1], args.seconds, processes=2) if sizes[-1] >= 2 else None
         peer = pysocialforce(n, sim_seconds=30.0)
-        rows.append({"n": n, "present": present, "single": rate, "vec2": vec, "psf": peer})
+        rows.append({"n": n, "present": present, "single": rate, "vec2": vec, "batch": batch,
+                     "procs": procs, "procs_b": sizes[-1], "psf": peer})
     gen = generation_rate()
     print(f"baseline: {base / 1e3:.0f} k small numpy ops/s (same process)\n")
-    print("| pedestrians | present | env steps/s (1 proc) | make_vec 2 workers | x single "
-          "| PySocialForce steps/s | PSF sim s/s | ours sim s/s |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("Lobby-steps per second (one step of one lobby = 0.25 s simulated); 'x' = ratio to "
+          "the single env in this run.\n")
+    print("| pedestrians | present | single env | make_vec async 2 workers (x) "
+          "| native B lobbies, 1 process (x) | native, 2 processes x B/2 (x) "
+          "| PySocialForce steps/s | ours ÷ PSF |")
+    print("|---:|---:|---:|---:|---|---:|---:|---:|")
     for r in rows:
-        vec = f"{r['vec2']:.0f} | {r['vec2'] / r['single']:.2f}" if r["vec2"] else "- | -"
-        psf = f"{r['psf'][0]:.0f} | {r['psf'][1]:.0f}" if r["psf"] else "not installed | -"
-        print(f"| {r['n']} | {r['present']:.1f} | {r['single']:.0f} | {vec} | {psf} | "
-              f"{r['single'] * 0.25:.0f} |")
+        one = r["single"]
+        vec = f"{r['vec2']:.0f} ({r['vec2'] / one:.2f})" if r["vec2"] else "-"
+        bat = "; ".join(f"B {b}: {v:.0f} ({v / one:.2f})" for b, v in r["batch"].items())
+        procs = f"B {r['procs_b']}: {r['procs']:.0f} ({r['procs'] / one:.2f})" \
+            if r["procs"] else "-"
+        best = max([one, *r["batch"].values(), r["procs"] or 0.0])
+        psf = (f"{r['psf'][0]:.0f} | {best / r['psf'][0]:.2f}" if r["psf"]
+               else "not installed | -")
+        print(f"| {r['n']} | {r['present']:.1f} | {one:.0f} | {vec} | {bat} | {procs} | {psf} |")
     print(f"\ndataset generation with expert labels: {gen:.0f} steps/s (one process)")
-    print("goals: >= 2000 steps/s at 10 pedestrians (1 process), >= 1.7x with 2 workers, "
-          "generation >= 1500 steps/s per core")
+    print("goals (#17): native B 32 >= 5000 lobby-steps/s at 10 pedestrians on one core, "
+          ">= 1.7x that over 2 processes; 100 pedestrians >= 5x PySocialForce")
     return rows
-
-
-if __name__ == "__main__":
-    main()

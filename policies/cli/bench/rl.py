@@ -1,6 +1,7 @@
 """RL benchmark: PPO env-steps per second end to end (collection plus updates).
 
-Suite ``tfvt``: the ``cpu`` TFVT preset, D 512, history 10, 2 ``SubprocVecEnv`` workers, for two
+Suite ``tfvt``: the ``cpu`` TFVT preset, D 512, history 10, 2 envs, on the native vector env
+(:mod:`policies.train.sb3_vec_env`, finetune's default) and on SB3's ``SubprocVecEnv``, for two
 policy configurations in the same process: ``lobby-sim finetune``'s default (only the heads
 learn, category sampling; the transformer's encoding of a rollout row is computed once per
 update) and PPO on every weight with the softmax action. Then where the time goes (collection:
@@ -216,7 +217,9 @@ def main(argv: list[str] | None = None) -> dict:
                     help="tfvt: the TFVT policy's PPO; stock: stock SB3 PPO, default vs token "
                          "extractor (default: both)")
     ap.add_argument("--steps", type=int, default=1024, help="tfvt: env steps to time per row")
-    ap.add_argument("--envs", type=int, default=2, help="tfvt: env workers")
+    ap.add_argument("--envs", type=int, default=2, help="tfvt: envs (lobbies)")
+    ap.add_argument("--vec", nargs="+", choices=("native", "subproc"),
+                    default=["native", "subproc"], help="tfvt: the vector envs to time")
     ap.add_argument("--n-steps", type=int, default=256, help="rollout length per env")
     ap.add_argument("--feature-dim", type=int, default=512)
     ap.add_argument("--rollouts", type=int, default=1,
@@ -248,30 +251,35 @@ def tfvt(args: argparse.Namespace) -> dict:
     base = baseline_ops_per_second()
     tmp = Path(tempfile.mkdtemp())
     build_model("cpu", args.feature_dim, 10).save_checkpoint(tmp / "bc.pt")
-    vec = make_vec("a_lobby", args.envs, 0, {"sensor.feature_dim": args.feature_dim})
     # `lobby-sim finetune`'s default first (heads only, category sampling), then PPO on every
-    # TFVT weight with the plain softmax action, in the same process.
+    # TFVT weight with the plain softmax action, in the same process; each on the native
+    # vector env (finetune's default) and on SB3's SubprocVecEnv.
     configs = (("heads", "category"), ("all", "softmax"))
-    results = {c: run_config(vec, tmp / "bc.pt", args.steps, args.n_steps, *c) for c in configs}
-    vec.close()
+    results = {}
+    for kind in args.vec:
+        vec = make_vec("a_lobby", args.envs, 0, {"sensor.feature_dim": args.feature_dim},
+                       vec_env=kind)
+        for c in configs:
+            results[(*c, kind)] = run_config(vec, tmp / "bc.pt", args.steps, args.n_steps, *c)
+        vec.close()
     print(f"baseline: {base / 1e3:.0f} k small numpy ops/s (same process); torch threads "
           f"1 while collecting, {torch.get_num_threads()} while updating\n")
-    print("| trainable | action sampling | envs | D | history | env-steps | wall [s] "
-          "| env-steps/s | goal |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
-    for (trainable, sampling), r in results.items():
-        print(f"| {trainable} | {sampling} | {args.envs} | {args.feature_dim} | 10 | "
+    print("| trainable | action sampling | vector env | envs | D | history | env-steps "
+          "| wall [s] | env-steps/s | goal |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    for (trainable, sampling, kind), r in results.items():
+        print(f"| {trainable} | {sampling} | {kind} | {args.envs} | {args.feature_dim} | 10 | "
               f"{r['steps']} | {r['wall']:.1f} | {r['steps_per_second']:.1f} | {GOAL:.0f} |")
     print("\nwhere the time goes:\n")
     print("| trainable | phase | seconds | share |")
     print("|---|---|---:|---:|")
-    for (trainable, _), r in results.items():
+    for (trainable, _, kind), r in results.items():
         fwd = r["forward_ms"] / 1e3 * r["steps"] / args.envs
         for name, sec in (("collection: policy forward (batch of envs)", fwd),
                           ("collection: env steps, IPC, buffer", max(r["collect"] - fwd, 0.0)),
                           ("PPO update (epochs x minibatches)", r["update"])):
-            print(f"| {trainable} | {name} | {sec:.1f} | {sec / r['wall']:.0%} |")
-    return {f"{t}/{a}": r for (t, a), r in results.items()}
+            print(f"| {trainable}, {kind} | {name} | {sec:.1f} | {sec / r['wall']:.0%} |")
+    return {f"{t}/{a}/{k}": r for (t, a, k), r in results.items()}
 
 
 if __name__ == "__main__":

@@ -116,16 +116,21 @@ def test_sigint_during_generate_exits_130_and_resume_finishes_it(tmp_path):
     assert (out / "manifest.json").is_file()
 
 
-def test_finetune_workers_leave_ctrl_c_to_the_main_process():
+@pytest.mark.parametrize("vec_env", ["native", "subproc"])
+def test_finetune_workers_leave_ctrl_c_to_the_main_process(vec_env):
     from policies.train.finetune import make_vec
 
-    vec = make_vec("a_lobby", 2, 0, {"sensor.feature_dim": 16, "episode.seconds": 5.0})
+    vec = make_vec("a_lobby", 2, 0, {"sensor.feature_dim": 16, "episode.seconds": 5.0},
+                   vec_env=vec_env)
     try:
         vec.reset()
-        for proc in vec.processes:  # what the terminal does to the whole process group
+        # SubprocVecEnv's processes, or the native env's (under VecMonitor and the adapter).
+        procs = vec.processes if vec_env == "subproc" else vec.venv.vec.worker_processes
+        assert len(procs) == 2
+        for proc in procs:  # what the terminal does to the whole process group
             os.kill(proc.pid, signal.SIGINT)
         time.sleep(0.5)
-        assert all(proc.is_alive() for proc in vec.processes)
+        assert all(proc.is_alive() for proc in procs)
         assert vec.reset()["features"].shape[0] == 2  # and they still answer
     finally:
         vec.close()
