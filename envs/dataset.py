@@ -53,6 +53,7 @@ import numpy as np
 
 from lobby_sim.atomic_write import atomic_dir, save_json, save_npy
 from lobby_sim.config import INTENTIONS, to_dict
+from lobby_sim.privileged import PRIVILEGED_DIM, privileged_features
 
 SCHEMA_VERSION = 1
 """Version of the on-disk layout; bumped on any incompatible change."""
@@ -67,8 +68,8 @@ _TOKEN_FILES = ("features", "boxes", "classes", "slots", "person_ids", "owner_id
 JOB_FILE = "job.json"
 """The job record in a dataset directory, written before the first shard."""
 
-JOB_FIELDS = ("schema_version", "lobby_sim_version", "self_memory", "config", "policy",
-              "action_library", "first_seed", "history", "video")
+JOB_FIELDS = ("schema_version", "lobby_sim_version", "self_memory", "features", "config",
+              "policy", "action_library", "first_seed", "history", "video")
 """What a job key covers, in the order a resume names the first difference (``self_memory``
 before ``config``, whose ``self_memory`` section only a self-memory job records)."""
 
@@ -77,6 +78,11 @@ MEMORY_FILES = ("addressed", "robot")
 
 OPTIONAL_FILES = ("video", *MEMORY_FILES)
 """Shard files a dataset may lack (old datasets still load)."""
+
+FEATURE_KINDS: tuple[str, ...] = ("tokens", "privileged")
+"""What a dataset's ``features`` hold: the camera's appearance features (``tokens``, D values
+per token) or the ground-truth state of whom each token shows (``privileged``,
+:data:`lobby_sim.privileged.PRIVILEGED_DIM` values; the ceiling of issue #20)."""
 
 NEGATIVE_MARGIN = 1.0
 """Negatives are steps at least this far from every expert trigger [s]."""
@@ -107,8 +113,8 @@ VIDEO_SIZE = (64, 36)
 """(width, height) of the stored camera rendering [px]."""
 
 
-def record_episode(env, seed: int, policy: str | Callable = "expert", video: bool = False
-                   ) -> dict[str, np.ndarray]:
+def record_episode(env, seed: int, policy: str | Callable = "expert", video: bool = False,
+                   features: str = "tokens") -> dict[str, np.ndarray]:
     """Run one episode and return the shard arrays (see the module docstring).
 
     Args:
@@ -118,6 +124,9 @@ def record_episode(env, seed: int, policy: str | Callable = "expert", video: boo
             callable ``(obs, info) -> action`` (e.g. a learner, for DAgger); labels are always
             the expert's.
         video: also render the camera view at :data:`VIDEO_SIZE` every step.
+        features: "tokens" (the camera's features) or "privileged" (each token's ground-truth
+            state instead, :func:`lobby_sim.privileged.privileged_features`); the episode is
+            the same either way (the state is read, no random number drawn).
     """
     if not callable(policy) and policy not in ("expert", "random"):
         raise ValueError(f"policy: expected 'expert', 'random' or a callable, got {policy!r}")
@@ -136,13 +145,16 @@ def record_episode(env, seed: int, policy: str | Callable = "expert", video: boo
         from lobby_sim.viz.camera_image import render_camera_image
 
         video_rng = np.random.default_rng([seed, 11])
+    if features not in FEATURE_KINDS:
+        raise ValueError(f"features: expected one of {list(FEATURE_KINDS)}, got {features!r}")
     while True:
         frame, snap = env.last_frame, env.last_snapshot
         if video:
             frames_rgb.append(render_camera_image(snap, env.sensor.camera, VIDEO_SIZE,
                                                   rng=video_rng))
         valid = np.flatnonzero(frame.mask)
-        cols["features"].append(frame.features[valid].astype(np.float16))
+        feats = frame.features if features == "tokens" else privileged_features(snap, frame)
+        cols["features"].append(feats[valid].astype(np.float16))
         cols["boxes"].append(frame.boxes[valid])
         cols["classes"].append(frame.classes[valid].astype(np.int8))
         cols["slots"].append(valid.astype(np.int8))
@@ -174,7 +186,7 @@ def record_episode(env, seed: int, policy: str | Callable = "expert", video: boo
             break
         obs, reward, term, trunc, info = env.step(act)
         cols["reward"].append(np.float32(reward))
-    d = env.cfg.sensor.feature_dim
+    d = env.cfg.sensor.feature_dim if features == "tokens" else PRIVILEGED_DIM
     out = {
         "frame_offsets": np.asarray(offsets, np.int64),
         "features": np.concatenate(cols["features"]).reshape(-1, d),
@@ -223,16 +235,16 @@ def _generate_one(args: tuple) -> tuple[int, dict[str, np.ndarray]]:
     Runs wherever the executor puts it (this process, a pool worker, a Ray worker); it writes
     nothing, so a killed task leaves nothing behind and a retry makes the same arrays.
     """
-    seed, policy, env_kwargs, video = args
+    seed, policy, env_kwargs, video, features = args
     if env_kwargs.get("_env") is not None:  # in-process: reuse the caller's env
-        return seed, record_episode(env_kwargs["_env"], seed, policy, video)
+        return seed, record_episode(env_kwargs["_env"], seed, policy, video, features)
     import gymnasium as gym
 
     import envs  # noqa: F401  (registers the ids in a worker process)
 
     kwargs = dict(env_kwargs)
     env = gym.make(env_id(kwargs.pop("self_memory", False)), **kwargs).unwrapped
-    return seed, record_episode(env, seed, policy, video)
+    return seed, record_episode(env, seed, policy, video, features)
 
 
 def env_id(self_memory: bool) -> str:
@@ -250,7 +262,7 @@ def _canonical(data: Any) -> Any:
 
 
 def job_record(cfg, library, policy: str, first_seed: int, history: int, video: bool,
-               self_memory: bool = False) -> dict[str, Any]:
+               self_memory: bool = False, features: str = "tokens") -> dict[str, Any]:
     """Everything that decides what the shards of a job hold (:data:`JOB_FIELDS`).
 
     The scenario enters as its resolved config (the preset or YAML with the overrides applied),
@@ -259,7 +271,8 @@ def job_record(cfg, library, policy: str, first_seed: int, history: int, video: 
 
     Without ``self_memory`` the record leaves the config's ``self_memory`` section and the
     ``self_memory`` field out (the memory then shapes nothing), so a job keeps the key it had
-    before the robot had a memory, and its datasets still resume.
+    before the robot had a memory, and its datasets still resume. Likewise ``features`` is
+    recorded only when it is not "tokens".
     """
     from lobby_sim import __version__
 
@@ -279,15 +292,19 @@ def job_record(cfg, library, policy: str, first_seed: int, history: int, video: 
     }
     if self_memory:
         record["self_memory"] = True
+    if features != "tokens":
+        record["features"] = features
     return _canonical(record)
 
 
 def job_key(record: dict[str, Any]) -> str:
     """sha256 of the canonical JSON (sorted keys, no spaces) of a job record's fields.
 
-    ``self_memory`` counts only when true, so jobs without it keep their earlier keys.
+    ``self_memory`` and ``features`` count only when set, so jobs without them keep their
+    earlier keys.
     """
-    fields = {k: record.get(k) for k in JOB_FIELDS if k != "self_memory" or record.get(k)}
+    fields = {k: record.get(k) for k in JOB_FIELDS
+              if k not in ("self_memory", "features") or record.get(k)}
     text = json.dumps(fields, sort_keys=True,
                       separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
@@ -393,8 +410,8 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
              policy: str = "expert", workers: int = 1, resume: bool = False,
              history: int = 10, overrides: dict[str, Any] | None = None,
              progress: bool = True, command: str = "", video: bool = False,
-             ray: str | None = None, executor=None, self_memory: bool = False
-             ) -> dict[str, Any]:
+             ray: str | None = None, executor=None, self_memory: bool = False,
+             features: str = "tokens") -> dict[str, Any]:
     """Generate a dataset of ``episodes`` episodes with seeds ``seed .. seed+episodes-1``.
 
     Shards are independent and keyed by seed, so the work splits across processes (and
@@ -414,6 +431,10 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
     own interaction state per token and per step (``addressed``, ``robot``); the policy that
     acts is the robot, so with the expert the memory holds the expert's own acts. It is part
     of the job: a resume into a dataset of the other kind is refused.
+
+    ``features`` (:data:`FEATURE_KINDS`): "privileged" stores each token's ground-truth state
+    instead of its appearance features (the same episodes and labels; the manifest's
+    ``feature_dim`` is then :data:`lobby_sim.privileged.PRIVILEGED_DIM`); also part of the job.
 
     Raises:
         DatasetError: the directory is not empty (without ``resume``), or holds another job
@@ -440,6 +461,8 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
         executor = make_executor(workers, ray)
     if not isinstance(self_memory, bool):
         raise ValueError(f"self_memory: expected True or False, got {self_memory!r}")
+    if features not in FEATURE_KINDS:
+        raise ValueError(f"features: expected one of {list(FEATURE_KINDS)}, got {features!r}")
     env_kwargs = {"scenario": scenario, "history": history, "overrides": dict(overrides or {})}
     env = gym.make(env_id(self_memory), **env_kwargs).unwrapped
     # Every shard is made from the config resolved once here (the one the job key covers),
@@ -447,7 +470,8 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
     env_kwargs = {"scenario": env.cfg, "history": history, "overrides": {},
                   "self_memory": self_memory}
     policy_name = policy if isinstance(policy, str) else getattr(policy, "name", "callable")
-    job = job_record(env.cfg, env.library, policy_name, seed, history, video, self_memory)
+    job = job_record(env.cfg, env.library, policy_name, seed, history, video, self_memory,
+                     features)
     key = job["key"] = job_key(job)
     job["episodes"] = episodes
     if resume:
@@ -486,13 +510,13 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
             done[s] = meta
     todo = [s for s in seeds if s not in done]
     t0 = time.perf_counter()
-    jobs = [(s, policy, env_kwargs, video) for s in todo]
+    jobs = [(s, policy, env_kwargs, video, features) for s in todo]
     if callable(policy) and executor.name == "processes" and executor.workers > 1:
         raise ValueError("workers: a callable policy runs in this process or on Ray only "
                          "(workers=1, or ray)")
     bar = _progress(len(seeds), "generate", progress, initial=len(done))
     if callable(policy) and executor.name == "serial":
-        jobs = [(s, p, {**kw, "_env": env}, v) for s, p, kw, v in jobs]
+        jobs = [(s, p, {**kw, "_env": env}, v, f) for s, p, kw, v, f in jobs]
     try:
         for s, arrays in executor.imap_unordered(_generate_one, jobs):
             done[s] = write_shard(root, s, arrays, key)
@@ -519,7 +543,9 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
         "env_id": env_id(self_memory),
         "seeds": seeds,
         "max_tokens": env.cfg.sensor.max_tokens,
-        "feature_dim": env.cfg.sensor.feature_dim,
+        "features": features,
+        "feature_dim": (env.cfg.sensor.feature_dim if features == "tokens"
+                        else PRIVILEGED_DIM),
         "action_library": {"version": env.library.version, "size": len(env.library),
                            "sha256": job["action_library"]["sha256"]},
         "job": job,
@@ -675,6 +701,8 @@ class EpisodeDataset:
         key = job.get("key") if isinstance(job, dict) else None
         self.max_tokens = int(self.manifest["max_tokens"])
         self.feature_dim = int(self.manifest["feature_dim"])
+        self.features_kind = self.manifest.get("features", "tokens")
+        """What the features hold (:data:`FEATURE_KINDS`; datasets before it: "tokens")."""
         self.self_memory = self.manifest.get("self_memory", False)
         if not isinstance(self.self_memory, bool):
             raise DatasetError(f"{mpath}: corrupt manifest (expected 'self_memory': true or "

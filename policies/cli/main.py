@@ -384,7 +384,7 @@ def cmd_table1(args: argparse.Namespace) -> int:
     from policies.experiments.table1 import run_table1
 
     r = run_table1(args.out, args.scale, seed=args.seed, video=not args.no_video,
-                   command=_command_line(args), ray=args.ray)
+                   command=_command_line(args), ray=args.ray, methods=args.methods)
     print(r["text"])
     print(f"written: {args.out}/table1.md, table1.json, manifest.json")
     return 0
@@ -660,6 +660,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="table1_out", help="output directory")
     p.add_argument("--seed", type=int, default=0, help="seed of the training runs")
     p.add_argument("--no-video", action="store_true", help="skip the video baseline")
+    p.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
+                   help="only these rows (default: all; names as in the table, e.g. "
+                        "'TFVT-HRI' 'ceiling: privileged state'); a rerun into the same --out "
+                        "reuses the finished ones")
     _ray_arg(p, "generate the datasets")
 
     p = _command(sub, "learning-curve", cmd_learning_curve,

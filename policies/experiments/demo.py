@@ -111,7 +111,7 @@ def run_demo(out: str | os.PathLike[str], scale: str = "tiny", progress: bool = 
     """Run the demo into ``out``; returns the path of the report."""
     from policies.eval.online import evaluate_online, markdown_table
     from policies.experiments.demo_report import demo_report
-    from policies.experiments.table1 import run_table1, stage_count
+    from policies.experiments.table1 import METHODS, run_table1, stage_count
     from policies.experiments.visualize import visualize
     from policies.train.pretrained import PRETRAINED
 
@@ -119,9 +119,12 @@ def run_demo(out: str | os.PathLike[str], scale: str = "tiny", progress: bool = 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     stamps: dict[str, float] = {}
-    stages = Stages(stage_count() + 3, progress)
+    # The rows on the camera's tokens: the privileged-state ceiling would add its own four
+    # datasets and a run to the front door (``lobby-sim table1`` has it).
+    methods = [m for m, spec in METHODS.items() if spec.get("features", "tokens") == "tokens"]
+    stages = Stages(stage_count(methods) + 3, progress)
     try:
-        table = run_table1(out / "table1", scale, on_stage=stages)
+        table = run_table1(out / "table1", scale, on_stage=stages, methods=methods)
         stamps["Table I (data, training, evaluation)"] = time.perf_counter() - t0
         run = out / "table1" / "runs" / "TFVT-HRI"
         pretrained = _pretrained_available()

@@ -64,6 +64,7 @@ METHODS: dict[str, dict[str, Any]] = {
     "w/o Cls. Emb.": {"ablate": ["class"], "history": 10},
     "single-frame TFVT": {"ablate": [], "history": 1},
     "token-GRU (no attention)": {"ablate": [], "history": 10, "encoder": "token_gru"},
+    "ceiling: privileged state": {"ablate": [], "history": 10, "features": "privileged"},
 }
 """The TFVT variants of the table (the video baseline is trained separately).
 
@@ -73,7 +74,10 @@ the paper's: its tokens only (no self-memory) and one-hot action labels, as a hu
 dataset has them. The ablations (w/o v, w/o Pos. Emb., w/o Cls. Emb., single frame) leave one
 part out of *ours*. ``token-GRU (no attention)`` replaces ours' transformer by a per-token MLP,
 a max-pool per frame and a GRU over the frames (same tokens, heads and loss): does attention
-across tokens and frames earn its cost?"""
+across tokens and frames earn its cost? ``ceiling: privileged state`` is ours trained the same
+way on the ground-truth state of whom each token shows instead of its appearance features
+(:mod:`lobby_sim.privileged`: positions, velocities, yaws, flags, a noise-free identity; no
+intention, phase or hurried label): what perfect perception would allow."""
 
 ROW_NOTES = (
     "Rows: **TFVT-HRI** is ours: the paper's model with the robot's self-memory of its own "
@@ -84,6 +88,11 @@ ROW_NOTES = (
     "labels; compare it with the paper's TFVT-HRI rows. The ablations leave one part out of "
     "ours. **token-GRU (no attention)** is ours with the transformer replaced by a per-token "
     "MLP, a max-pool per frame and a GRU over the frames (same tokens, heads and loss). "
+    "**ceiling: privileged state** is a ceiling, not a method: ours trained the same way on the "
+    "ground-truth state of whom each token shows (positions, velocities, body and head yaw, "
+    "phone / waving / talking / sitting flags, a noise-free identity code; no intention, phase "
+    "or hurried label) instead of the camera's appearance features, on the same episodes: what "
+    "perfect perception would allow this learner. "
     "Modes: *actor_only* is the paper's (the actor's top-5 sampled pick, NULL included, "
     "is the trigger); *actor_calibrated* initiates iff 1 - p̂(NULL) >= H_a, H_a chosen at max "
     "F1 on the validation episodes like the trigger threshold H (ours: the actor trained at 1:4 "
@@ -177,9 +186,18 @@ def _evaluation(run: Path, test: Path, progress: bool) -> dict[str, Any]:
     return evaluate_run(run, test, progress=progress)
 
 
+def feature_kinds(methods: list[str] | None = None, video: bool = True) -> list[str]:
+    """The dataset kinds (:data:`envs.dataset.FEATURE_KINDS`) ``methods`` and the video need."""
+    kinds = {METHODS[m].get("features", "tokens") for m in methods or METHODS}
+    if video:
+        kinds.add("tokens")  # the video is stored with the token datasets
+    return [k for k in ("tokens", "privileged") if k in kinds]
+
+
 def stage_count(methods: list[str] | None = None, video: bool = True) -> int:
     """How many times :func:`run_table1` calls its ``on_stage``: datasets, methods, video."""
-    return 2 * len(LOBBIES) + len(methods or METHODS) + int(video)
+    datasets = 2 * len(LOBBIES) * len(feature_kinds(methods, video))
+    return datasets + len(methods or METHODS) + int(video)
 
 
 def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
@@ -210,33 +228,44 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         progress = False
     if scale not in SCALES:
         raise ValueError(f"--scale {scale!r}: expected one of {sorted(SCALES)}")
+    unknown = [m for m in methods or [] if m not in METHODS]
+    if unknown:
+        raise ValueError(f"--methods: unknown {unknown}; expected some of {list(METHODS)}")
     sc = SCALES[scale]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     over = {"sensor.feature_dim": sc.feature_dim}
-    data: dict[str, dict[str, Path]] = {}
-    with make_executor(sc.workers, ray) as executor:  # one cluster for the four datasets
-        for lob in LOBBIES:
-            data[lob] = {}
-            for split, n, s0 in (("train", sc.train_episodes, TRAIN_SEED[lob]),
-                                 ("test", sc.test_episodes, TEST_SEED[lob])):
-                d = out / "data" / f"{lob}_{split}"
-                stage(f"generating {lob} {split}")
-                t = time.perf_counter()
-                if not (d / "manifest.json").is_file():
-                    generate(d, lob, n, s0, resume=d.exists(), overrides=over,
-                             progress=progress, video=video, executor=executor,
-                             command=f"table1 --scale {scale}", self_memory=True)
-                timings[f"generate {lob} {split}"] = time.perf_counter() - t
-                data[lob][split] = d
-    train_dirs = [data[lob]["train"] for lob in LOBBIES]
+    # data[kind][lobby][split]: the token datasets (with the video) and, for the ceiling, the
+    # privileged ones: the same seeds, so the same episodes and labels.
+    data: dict[str, dict[str, dict[str, Path]]] = {}
+    with make_executor(sc.workers, ray) as executor:  # one cluster for all datasets
+        for kind in feature_kinds(methods, video):
+            suffix = "" if kind == "tokens" else f"_{kind}"
+            data[kind] = {}
+            for lob in LOBBIES:
+                data[kind][lob] = {}
+                for split, n, s0 in (("train", sc.train_episodes, TRAIN_SEED[lob]),
+                                     ("test", sc.test_episodes, TEST_SEED[lob])):
+                    d = out / "data" / f"{lob}_{split}{suffix}"
+                    stage(f"generating {lob} {split}{suffix.replace('_', ' ')}")
+                    t = time.perf_counter()
+                    if not (d / "manifest.json").is_file():
+                        generate(d, lob, n, s0, resume=d.exists(), overrides=over,
+                                 progress=progress, video=video and kind == "tokens",
+                                 executor=executor, command=f"table1 --scale {scale}",
+                                 self_memory=True, features=kind)
+                    timings[f"generate {lob} {split}{suffix}"] = time.perf_counter() - t
+                    data[kind][lob][split] = d
     rows: dict[tuple[str, str], dict[str, dict[str, float]]] = {}
     details: dict[str, Any] = {}
     for method in methods or list(METHODS):
         spec = METHODS[method]
-        run = out / "runs" / method.replace("/", "").replace(" ", "_").replace(".", "")
+        kind_data = data[spec.get("features", "tokens")]
+        train_dirs = [kind_data[lob]["train"] for lob in LOBBIES]
+        run = out / "runs" / method.replace("/", "").replace(" ", "_").replace(".", "").replace(
+            ":", "")
         stage(f"training and evaluating {method}")
         t = time.perf_counter()
         if not (run / "manifest.json").is_file():
@@ -249,7 +278,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         timings[f"train {method}"] = time.perf_counter() - t
         details[method] = {}
         for lob in LOBBIES:
-            res = _evaluation(run, data[lob]["test"], progress)
+            res = _evaluation(run, kind_data[lob]["test"], progress)
             details[method][lob] = {k: v for k, v in res.items() if k != "_curve"}
             modes = ("trigger_only",) if method == "single-frame TFVT" else (
                 "trigger_only", "actor_only", "actor_calibrated", "trigger_actor")
@@ -260,13 +289,14 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
 
         stage("training and evaluating the video baseline")
         t = time.perf_counter()
-        vrows, vdetails = video_baseline_rows(out, data, sc, seed, progress)
+        vrows, vdetails = video_baseline_rows(out, data["tokens"], sc, seed, progress)
         timings["video baseline"] = time.perf_counter() - t
         rows = {**vrows, **rows}
         details["R(2+1)D-style"] = vdetails
     wall = time.perf_counter() - t0
+    first = next(iter(data.values()))  # every kind holds the same episodes
     counts = {lob: {split: EpisodeDataset(d, verify=False).manifest["rows"]
-                    for split, d in data[lob].items()} for lob in LOBBIES}
+                    for split, d in first[lob].items()} for lob in LOBBIES}
     text = "\n".join([
         f"# Table I, simulated (scale `{scale}`)", "",
         "Trained on the A- and B-lobby training episodes together, tested on held-out seeds of "
@@ -292,6 +322,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
     save_json(out / "manifest.json", provenance(
         "table1", command, scale=scale, scale_settings=asdict(sc), seed=seed,
         methods=list(methods or METHODS), video=video,
-        data={lob: {split: str(d) for split, d in data[lob].items()} for lob in LOBBIES},
+        data={kind: {lob: {split: str(d) for split, d in by_lobby[lob].items()}
+                     for lob in LOBBIES} for kind, by_lobby in data.items()},
         outputs=["table1.md", "table1.json"], wall_seconds=wall))
     return {"rows": rows, "text": text, "wall_seconds": wall, "timings": timings}
