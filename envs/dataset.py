@@ -375,13 +375,14 @@ def _read_job(root: Path) -> dict[str, Any] | None:
 def _check_same_job(root: Path, old: dict[str, Any], new: dict[str, Any], episodes: int
                     ) -> None:
     """Refuse to resume ``old`` as ``new`` (one line naming the first difference)."""
-    hint = ("resume with the same scenario, overrides, seed, policy, history, video and "
-            "self_memory, or choose another output directory")
+    hint = ("resume with the same scenario, overrides, seed, policy, history, video, "
+            "self_memory and features, or choose another output directory")
+    # A record without self_memory (features) is a job without it (made before, or without).
+    unset = {"self_memory": False, "features": "tokens"}
     if old["key"] != new["key"]:
-        # A record without self_memory is a job without it (made before, or without it).
         diff = _first_difference(
-            {k: old.get(k, False if k == "self_memory" else _ABSENT) for k in JOB_FIELDS},
-            {k: new.get(k, False) if k == "self_memory" else new[k] for k in JOB_FIELDS}, "")
+            {k: old.get(k, unset.get(k, _ABSENT)) for k in JOB_FIELDS},
+            {k: new.get(k, unset[k]) if k in unset else new[k] for k in JOB_FIELDS}, "")
         if diff is None:
             raise DatasetError(f"{root}: cannot resume: its job key {old['key'][:12]} differs "
                                f"from this job's {new['key'][:12]} ({hint})")

@@ -3,8 +3,10 @@
 Generates A- and B-lobby train and test data with the robot's self-memory (env v1; test seeds
 never overlap train seeds), trains the full TFVT (ours), the paper's setting, the model without
 self-memory, its three ablations (without v, without the position embedding, without the class
-embedding), the single-frame TFVT (history 1) and the clip-level R(2+1)D-style video baseline on
-the union of both lobbies' training data (as the paper trained one model on both), and reports
+embedding), the single-frame TFVT (history 1), the attention-free token-GRU, the clip-level
+R(2+1)D-style video baseline and a ceiling (ours on privileged ground-truth state, from datasets
+of the same episodes with ``features="privileged"``) on the union of both lobbies' training data
+(as the paper trained one model on both), and reports
 Precision / Recall / AP / AR / F1 per inference mode and lobby, in the paper's layout, with the
 paper's numbers beside for reference.
 """

@@ -441,3 +441,46 @@ def test_self_memory_files_come_in_pairs(tmp_path, memory_dataset):
     meta_path.write_text(json.dumps(meta))
     with pytest.raises(DatasetError, match="a checksum of addressed.npy but none of robot.npy"):
         EpisodeDataset(bad, verify=False)
+
+
+# ------------------------------------------------------------------------------------------
+# privileged datasets (issue #20's ceiling): the same episodes, ground-truth state as features
+
+
+@pytest.fixture(scope="module")
+def privileged_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds") / "priv"
+    generate(root, "a_lobby", episodes=2, seed=3, overrides=SMALL, progress=False,
+             self_memory=True, features="privileged")
+    return root
+
+
+def test_privileged_dataset_holds_the_same_episodes_with_state_features(
+        privileged_dataset, memory_dataset):
+    from lobby_sim.privileged import PRIVILEGED_DIM
+
+    priv, tok = EpisodeDataset(privileged_dataset), EpisodeDataset(memory_dataset)
+    assert priv.features_kind == "privileged" and tok.features_kind == "tokens"
+    assert priv.feature_dim == PRIVILEGED_DIM and tok.feature_dim == SMALL["sensor.feature_dim"]
+    for a, b in zip(priv.shards, tok.shards):
+        for k in ("boxes", "classes", "person_ids", "expert", "acted", "addressed", "robot"):
+            assert np.array_equal(a[k], b[k]), k
+        assert a["features"].shape == (b["features"].shape[0], PRIVILEGED_DIM)
+    w = priv.window(0, 30, 10)
+    assert w["features"].shape == (10, priv.max_tokens, PRIVILEGED_DIM)
+    # Clutter (false positives) carries nothing; real persons carry their state.
+    sh = priv.shards[0]
+    fp = np.asarray(sh["false_pos"])
+    assert fp.any() and not np.asarray(sh["features"])[fp].any()
+    person = np.asarray(sh["person_ids"]) >= 0
+    assert (np.asarray(sh["features"])[person, 14] == 1).all()
+
+
+def test_resume_refuses_privileged_into_a_token_dataset(tmp_path, memory_dataset):
+    root = tmp_path / "d"
+    shutil.copytree(memory_dataset, root)
+    with pytest.raises(DatasetError, match="cannot resume a different job: features"):
+        generate(root, "a_lobby", episodes=2, seed=3, overrides=SMALL, progress=False,
+                 resume=True, self_memory=True, features="privileged")
+    with pytest.raises(ValueError, match="features: expected one of"):
+        generate(tmp_path / "e", "a_lobby", episodes=1, seed=3, features="pixels")

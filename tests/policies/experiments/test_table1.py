@@ -1,0 +1,46 @@
+"""Table I's rows pick their datasets: the ceiling trains and tests on privileged state."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from envs.dataset import EpisodeDataset
+from lobby_sim.privileged import PRIVILEGED_DIM
+from policies.experiments.table1 import METHODS, feature_kinds, run_table1, stage_count
+
+CEILING = "ceiling: privileged state"
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def test_each_kind_of_data_is_made_only_when_a_row_needs_it():
+    assert feature_kinds() == ["tokens", "privileged"]
+    assert feature_kinds(["TFVT-HRI"], video=False) == ["tokens"]
+    assert feature_kinds([CEILING], video=False) == ["privileged"]
+    assert feature_kinds([CEILING], video=True) == ["tokens", "privileged"]
+    # 4 datasets per kind, one stage per method, one for the video baseline.
+    assert stage_count() == 8 + len(METHODS) + 1
+    assert stage_count([CEILING], video=False) == 4 + 1
+
+
+def test_the_ceiling_row_trains_and_tests_on_privileged_state(tmp_path):
+    stages: list[str] = []
+    r = run_table1(tmp_path, "micro", methods=[CEILING], video=False, on_stage=stages.append)
+    assert len(stages) == stage_count([CEILING], video=False)
+    assert (CEILING, "trigger_only") in r["rows"] and (CEILING, "actor_only") in r["rows"]
+    assert f"| {CEILING} | trigger_only |" in r["text"]
+    made = sorted(p.name for p in (tmp_path / "data").iterdir())
+    assert made == ["a_lobby_test_privileged", "a_lobby_train_privileged",
+                    "b_lobby_test_privileged", "b_lobby_train_privileged"]
+    ds = EpisodeDataset(tmp_path / "data" / "a_lobby_train_privileged")
+    assert ds.features_kind == "privileged" and ds.feature_dim == PRIVILEGED_DIM
+    run = next((tmp_path / "runs").iterdir())
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert manifest["model_config"]["feature_dim"] == PRIVILEGED_DIM
+
+
+def test_an_unknown_method_is_named():
+    with pytest.raises(ValueError, match=r"--methods: unknown \['TFVT'\]"):
+        run_table1("unused", "micro", methods=["TFVT"])
