@@ -660,10 +660,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="table1_out", help="output directory")
     p.add_argument("--seed", type=int, default=0, help="seed of the training runs")
     p.add_argument("--no-video", action="store_true", help="skip the video baseline")
-    p.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
+    p.add_argument("--methods", nargs="*", default=None, metavar="METHOD",
                    help="only these rows (default: all; names as in the table, e.g. "
-                        "'TFVT-HRI' 'ceiling: privileged state'); a rerun into the same --out "
-                        "reuses the finished ones")
+                        "'TFVT-HRI' 'ceiling: privileged state'; none: the video baseline "
+                        "only); a rerun into the same --out reuses the finished ones")
     _ray_arg(p, "generate the datasets")
 
     p = _command(sub, "learning-curve", cmd_learning_curve,

@@ -25,6 +25,7 @@ from envs.dataset import EpisodeDataset, generate
 from lobby_sim.atomic_write import save_json, save_text
 from policies.common.provenance import provenance
 from policies.eval.offline import evaluate_run
+from policies.experiments.video_rows import format_curve, video_baseline_rows
 from policies.train.runs import train_run
 
 LOBBIES = ("a_lobby", "b_lobby")
@@ -119,11 +120,12 @@ SCALES = {
                    workers=1),
     # The demo's scale: minutes, to show the pipeline end to end (numbers are noisy).
     "tiny": Scale(train_episodes=10, test_episodes=4, epochs=3, video_epochs=2, feature_dim=128),
-    # Under an hour on 2 CPU cores; the episodes per lobby from the learning curve
-    # (docs/learning_curve.md).
-    "small": Scale(train_episodes=320, test_episodes=30, epochs=20, video_epochs=3),
+    # About an hour and a half on 2 CPU cores (docs/table1_small.md: each row's wall time); the
+    # episodes per lobby from the learning curve (docs/learning_curve.md). The video baseline
+    # trains as many epochs as TFVT (issue #20: its learning curve is in the table).
+    "small": Scale(train_episodes=320, test_episodes=30, epochs=20, video_epochs=20),
     # Closer to the paper's ~3900 positives; for a GPU machine.
-    "paper": Scale(train_episodes=1200, test_episodes=200, epochs=30, video_epochs=15),
+    "paper": Scale(train_episodes=1200, test_episodes=200, epochs=30, video_epochs=30),
 }
 
 TRAIN_SEED = {"a_lobby": 0, "b_lobby": 100_000}
@@ -190,7 +192,8 @@ def _evaluation(run: Path, test: Path, progress: bool) -> dict[str, Any]:
 
 def feature_kinds(methods: list[str] | None = None, video: bool = True) -> list[str]:
     """The dataset kinds (:data:`envs.dataset.FEATURE_KINDS`) ``methods`` and the video need."""
-    kinds = {METHODS[m].get("features", "tokens") for m in methods or METHODS}
+    kinds = {METHODS[m].get("features", "tokens")
+             for m in (METHODS if methods is None else methods)}
     if video:
         kinds.add("tokens")  # the video is stored with the token datasets
     return [k for k in ("tokens", "privileged") if k in kinds]
@@ -199,7 +202,7 @@ def feature_kinds(methods: list[str] | None = None, video: bool = True) -> list[
 def stage_count(methods: list[str] | None = None, video: bool = True) -> int:
     """How many times :func:`run_table1` calls its ``on_stage``: datasets, methods, video."""
     datasets = 2 * len(LOBBIES) * len(feature_kinds(methods, video))
-    return datasets + len(methods or METHODS) + int(video)
+    return datasets + len(METHODS if methods is None else methods) + int(video)
 
 
 def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
@@ -233,6 +236,9 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
     unknown = [m for m in methods or [] if m not in METHODS]
     if unknown:
         raise ValueError(f"--methods: unknown {unknown}; expected some of {list(METHODS)}")
+    methods = list(METHODS) if methods is None else list(methods)  # []: the video row only
+    if not methods and not video:
+        raise ValueError("--methods: no rows to make (no method given and --no-video)")
     sc = SCALES[scale]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -262,7 +268,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
                     data[kind][lob][split] = d
     rows: dict[tuple[str, str], dict[str, dict[str, float]]] = {}
     details: dict[str, Any] = {}
-    for method in methods or list(METHODS):
+    for method in methods:
         spec = METHODS[method]
         kind_data = data[spec.get("features", "tokens")]
         train_dirs = [kind_data[lob]["train"] for lob in LOBBIES]
@@ -287,8 +293,6 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
             for mode in modes:
                 rows.setdefault((method, mode), {})[lob] = res[mode]
     if video:
-        from policies.experiments.video_rows import video_baseline_rows
-
         stage("training and evaluating the video baseline")
         t = time.perf_counter()
         vrows, vdetails = video_baseline_rows(out, data["tokens"], sc, seed, progress)
@@ -306,9 +310,14 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         "135k-negative test set); threshold of maximum F1 chosen on the validation episodes of "
         "the same lobby (the video baseline is trained per lobby).", "", ROW_NOTES, "",
         format_table(rows), "",
-        "Event level, trigger-only at the same threshold (a trigger within ±0.5 s of the "
-        "expert's; *busy*: the robot is busy for the picked action's duration after it fires):",
-        "", format_events({m: d for m, d in details.items() if m in METHODS}), "",
+        *(["Event level, trigger-only at the same threshold (a trigger within ±0.5 s of the "
+            "expert's; *busy*: the robot is busy for the picked action's duration after it "
+            "fires):", "", format_events({m: d for m, d in details.items() if m in METHODS}),
+            ""] if methods else []),
+        *([f"The video baseline's learning curve ({sc.video_epochs} epochs per lobby; "
+           "validation on balanced clips of held-out training episodes, best.pt = the epoch of "
+           "highest validation AP):", "", format_curve(details["R(2+1)D-style"]), ""]
+          if "R(2+1)D-style" in details else []),
         "Data (steps / expert triggers): " + "; ".join(
             f"{lob} train {counts[lob]['train']['steps']} / {counts[lob]['train']['positives']},"
             f" test {counts[lob]['test']['steps']} / {counts[lob]['test']['positives']}"
@@ -323,7 +332,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         indent=1, default=float))
     save_json(out / "manifest.json", provenance(
         "table1", command, scale=scale, scale_settings=asdict(sc), seed=seed,
-        methods=list(methods or METHODS), video=video,
+        methods=methods, video=video,
         data={kind: {lob: {split: str(d) for split, d in by_lobby[lob].items()}
                      for lob in LOBBIES} for kind, by_lobby in data.items()},
         outputs=["table1.md", "table1.json"], wall_seconds=wall))

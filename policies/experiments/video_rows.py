@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +16,32 @@ from policies.common.metrics import (
 )
 from policies.video.model import load_video_baseline
 from policies.video.train import train_video_baseline, video_scores
+
+CURVE_KEYS = ("train_loss", "val_loss", "val_trigger_ap", "val_trigger_f1")
+"""What the video baseline's learning curve keeps per epoch (validation: balanced clips)."""
+
+
+def learning_curve(history: list[dict[str, Any]]) -> list[dict[str, float]]:
+    """Per epoch (1-based): train loss and validation loss, trigger AP and F1 (NaN if none)."""
+    return [{"epoch": i + 1, **{k: float(h.get(k, float("nan"))) for k in CURVE_KEYS}}
+            for i, h in enumerate(history)]
+
+
+def format_curve(details: dict[str, dict[str, Any]]) -> str:
+    """A markdown table of the video baseline's per-epoch curve, one column group per lobby."""
+    lobbies = list(details)
+    head = "| epoch | " + " | ".join(f"{lob} train loss | {lob} val loss | {lob} val AP | "
+                                      f"{lob} val F1" for lob in lobbies) + " |"
+    sep = "|---:|" + "---:|" * (4 * len(lobbies))
+    lines = [head, sep]
+    for e in range(max(len(details[lob]["curve"]) for lob in lobbies)):
+        cells = []
+        for lob in lobbies:
+            curve = details[lob]["curve"]
+            c = curve[e] if e < len(curve) else {}
+            cells += [f"{c.get(k, float('nan')):.3f}" for k in CURVE_KEYS]
+        lines.append(f"| {e + 1} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def video_baseline_rows(out: Path, data: dict[str, dict[str, Path]], scale, seed: int,
@@ -37,6 +64,7 @@ def video_baseline_rows(out: Path, data: dict[str, dict[str, Path]], scale, seed
             train_video_baseline(train, tr, va, run, epochs=scale.video_epochs, seed=seed,
                                  progress=progress, num_threads=2)
         model = load_video_baseline(run / "best.pt")
+        history = json.loads((run / "history.json").read_text())
         val = video_scores(model, train, va, progress=progress)
         threshold = max_f1_threshold(val["scores"], val["labels"])[0]
         test_ds = EpisodeDataset(splits["test"], verify=False)
@@ -47,6 +75,6 @@ def video_baseline_rows(out: Path, data: dict[str, dict[str, Path]], scale, seed
         p, r, f = precision_recall_f1(s, y, threshold)
         rows[lob] = {"precision": p, "recall": r, "f1": f, "ap": average_precision(s, y),
                      "ar": average_recall(s, y)}
-        details[lob] = {"threshold": threshold, **rows[lob]}
+        details[lob] = {"threshold": threshold, **rows[lob], "curve": learning_curve(history)}
         save_json(run / f"eval_{lob}.json", details[lob])
     return {("R(2+1)D-style", "-"): rows}, details
