@@ -66,13 +66,13 @@ AUTORESET_MODES: tuple[AutoresetMode, ...] = (AutoresetMode.NEXT_STEP, Autoreset
 def check_autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
     """``mode`` as an ``AutoresetMode`` the lobby vector envs implement, or a ``ValueError``."""
     try:
-        mode = AutoresetMode(mode)
+        known = AutoresetMode(mode)
     except ValueError:
-        mode = None
-    if mode not in AUTORESET_MODES:
+        known = None
+    if known not in AUTORESET_MODES:
         raise ValueError("autoreset_mode: expected one of "
                          f"{[m.value for m in AUTORESET_MODES]}, got {mode!r}")
-    return mode
+    return known
 
 
 def merge_infos(env: VectorEnv, infos: Sequence[dict[str, Any]]) -> dict[str, Any]:

@@ -141,7 +141,8 @@ def test_process_env_get_attr_and_render():
     (lambda: ProcessLobbyVectorEnv(2, processes=3, **SHORT), "processes: expected at most"),
     (lambda: LobbyVectorEnv(2, features_dtype="float64", **SHORT), "features_dtype: expected"),
     (lambda: LobbyVectorEnv(2, max_episode_steps=0, **SHORT), "max_episode_steps: expected"),
-    (lambda: LobbyVectorEnv(2, autoreset_mode="disabled", **SHORT), "autoreset_mode: expect"),
+    (lambda: LobbyVectorEnv(2, autoreset_mode="disabled", **SHORT),
+     "autoreset_mode: expected .* got .disabled."),
 ])
 def test_bad_arguments_get_one_line_errors(make, message):
     with pytest.raises(ValueError, match=message):
