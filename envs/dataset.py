@@ -6,7 +6,9 @@ Layout of a dataset directory::
     DIR/manifest.json           schema, config, seeds, library version, row counts, checksums
     DIR/shards/ep_00000042/     one shard per episode seed, written to a temp name then renamed
         frame_offsets.npy (T+1,) int64   valid tokens of step t are rows [off[t], off[t+1])
-        features.npy      (V, D) float16 the valid tokens only (ragged): frames stored once
+        features.npy      (V, D) float16 the valid tokens only (ragged): frames stored once;
+                                 with ``features="privileged"`` each token's ground-truth state
+                                 instead (D = 19, :mod:`lobby_sim.privileged`)
         boxes.npy         (V, 4) float32
         classes.npy       (V,)   int8
         slots.npy         (V,)   int8    slot index of each token within its frame

@@ -235,7 +235,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
     m = generate(args.out, args.scenario, args.episodes, args.seed, policy=args.policy,
                  workers=args.workers, resume=args.resume, history=args.history,
                  overrides=_overrides(args.set), video=args.video,
-                 command=_command_line(args), ray=args.ray, self_memory=args.self_memory)
+                 command=_command_line(args), ray=args.ray, self_memory=args.self_memory,
+                 features=args.features)
     g = m["generation"]
     rate = g["steps_per_second"]
     print(f"{args.out}: {len(m['seeds'])} episodes, {m['rows']['steps']} steps, "
@@ -563,6 +564,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--self-memory", action="store_true",
                    help="record with LobbyGreeting-v1: also store the robot's own interaction"
                         " state (addressed, robot)")
+    p.add_argument("--features", choices=("tokens", "privileged"), default="tokens",
+                   help="what each token's features hold: the camera's appearance features, "
+                        "or the ground-truth state of whom it shows (a ceiling; "
+                        "lobby_sim/privileged.py)")
     _ray_arg(p, "one task per episode")
 
     p = _command(sub, "train-bc", cmd_train_bc, "behaviour-clone TFVT on datasets")
