@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Callable
 from typing import Any
@@ -120,6 +121,16 @@ def run_threshold(run: str | os.PathLike[str], scenario: str | None = None) -> f
     return operating_threshold(run, scenario, manifest=manifest)
 
 
+def _check_acts_on_tokens(run) -> None:
+    """Refuse a run trained on privileged state: the env's observation holds no such thing."""
+    manifest = run / "manifest.json"
+    if manifest.is_file() and json.loads(manifest.read_text()).get("features") == "privileged":
+        from policies.train.run_manifest import RunError
+
+        raise RunError(f"--policy {run}: trained on privileged ground-truth state (a Table I "
+                       "ceiling, not a policy); it cannot act on the camera's tokens")
+
+
 def load_run_model(run: str | os.PathLike[str], device: str = "cpu"):
     """The TFVT model of a behaviour-cloning or fine-tuning run directory.
 
@@ -134,6 +145,7 @@ def load_run_model(run: str | os.PathLike[str], device: str = "cpu"):
     for name in ("tfvt_finetuned.pt", "best.pt"):
         if (run / name).is_file():
             check_complete(run, option="--policy")
+            _check_acts_on_tokens(run)
             return TFVT.from_checkpoint(run / name, map_location=device).eval()
     check_complete(run, option="--policy")
     raise RunError(f"--policy {run}: expected a run directory with best.pt (train-bc) or "

@@ -155,6 +155,10 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
     dims = {ds.feature_dim for ds in datasets}
     if len(dims) != 1:
         raise DatasetError(f"--data: datasets disagree on the feature size D: {sorted(dims)}")
+    kinds = {ds.features_kind for ds in datasets}
+    if len(kinds) != 1:
+        raise DatasetError(f"--data: datasets disagree on what their features hold: "
+                           f"{sorted(kinds)} (tokens or privileged state)")
     # Datasets are generated with the shipped library (envs.dataset.generate takes no other), so
     # the model's action ids index it; a dataset recording another one cannot be trained on.
     library = default_library()
@@ -214,6 +218,7 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
         "action_library": library_record(library, out),
         "preset": preset, "ablate": list(ablate), "history": history,
         "model_config": model.config.to_dict(), "bc_config": cfg.__dict__,
+        "features": next(iter(kinds)),
         "lobby_sim_version": __version__, "torch_version": torch.__version__,
         "train_samples_per_epoch": len(train_ds), "val_samples": len(val_ds),
         "negatives_per_positive": negatives_per_positive,

@@ -44,3 +44,19 @@ def test_the_ceiling_row_trains_and_tests_on_privileged_state(tmp_path):
 def test_an_unknown_method_is_named():
     with pytest.raises(ValueError, match=r"--methods: unknown \['TFVT'\]"):
         run_table1("unused", "micro", methods=["TFVT"])
+
+
+def test_a_ceiling_run_cannot_act_in_the_env(tmp_path):
+    from envs.dataset import generate
+    from policies.eval.agents import load_run_model
+    from policies.train.run_manifest import RunError
+    from policies.train.runs import train_run
+
+    data = tmp_path / "priv"
+    generate(data, "a_lobby", 3, 0, overrides={"episode.seconds": 10.0}, progress=False,
+             self_memory=True, features="privileged")
+    run = tmp_path / "run"
+    train_run([data], run, epochs=1, progress=False)
+    assert json.loads((run / "manifest.json").read_text())["features"] == "privileged"
+    with pytest.raises(RunError, match="trained on privileged ground-truth state"):
+        load_run_model(run)
