@@ -354,7 +354,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
                  action_sampling=args.action_sampling, trainable=args.trainable,
                  gamma=args.gamma, gae_lambda=args.gae_lambda, overwrite=args.overwrite,
                  command=_command_line(args), ray=args.ray, envs_per_actor=args.envs_per_actor,
-                 tensorboard=args.tensorboard, vec_env=args.vec_env)
+                 tensorboard=args.tensorboard, vec_env=args.vec_env,
+                 val_every=args.val_every, val_episodes=args.val_episodes)
     print(f"{args.out}: {m['steps']} steps in {m['wall_seconds']:.0f} s "
           f"({m['steps_per_second']:.1f} steps/s)")
     return 0
@@ -643,6 +644,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "process per env); the same transitions either way")
     p.add_argument("--tensorboard", action="store_true",
                    help="also log to TensorBoard in OUT/tensorboard (the tensorboard extra)")
+    p.add_argument("--val-every", type=int, default=0, metavar="STEPS",
+                   help="score the policy every STEPS env-steps on validation episodes of its "
+                        "own seeds and keep the best as OUT/best_val.zip (0: off)")
+    p.add_argument("--val-episodes", type=int, default=8,
+                   help="validation episodes per scoring (stepped together)")
 
     p = _command(sub, "evaluate-online", cmd_evaluate_online,
                  "simulated user study of policies")

@@ -154,7 +154,8 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
              action_sampling: str = "category", trainable: str = "heads", gamma: float = 0.98,
              gae_lambda: float = 0.9, overwrite: bool = False, ray: str | None = None,
              envs_per_actor: int = 1, tensorboard: bool = False,
-             vec_env: str = "native") -> dict[str, Any]:
+             vec_env: str = "native", val_every: int = 0, val_episodes: int = 8
+             ) -> dict[str, Any]:
     """PPO fine-tuning from a BC run; returns the manifest (see the module docstring).
 
     The policy acts at the BC run's operating point H (its max-F1 threshold on validation
@@ -169,12 +170,18 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     (:mod:`policies.train.ray_vec_env`); the learner stays in this process. Without it,
     ``vec_env`` (:data:`VEC_ENVS`) says how they step: "native", the lobby vector env over one
     worker process per core (:mod:`policies.train.sb3_vec_env`), or SB3's ``SubprocVecEnv``.
+
+    ``val_every`` > 0 scores the policy every that many env-steps on ``val_episodes`` validation
+    episodes of its own seeds and keeps the best as ``best_val.zip``
+    (:mod:`policies.train.online_validation`); every rollout logs its trigger rate and category
+    mix (:class:`policies.train.ppo_callbacks.RolloutMix`).
     """
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import Logger, make_output_format
     from stable_baselines3.common.utils import set_random_seed
 
-    from policies.train.ppo_callbacks import BCAnchor, PhaseThreads
+    from policies.train.online_validation import VALIDATION_SEED, OnlineValidation
+    from policies.train.ppo_callbacks import BCAnchor, PhaseThreads, RolloutMix
     from policies.train.ppo_policy import IndexedRolloutBuffer, TFVTActorCriticPolicy
 
     if tensorboard:
@@ -186,6 +193,9 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     check_complete(bc_run)
     if steps < 1 or n_envs < 1:
         raise ValueError(f"--steps and --envs: expected positive numbers, got {steps}, {n_envs}")
+    if val_every < 0 or val_episodes < 1:
+        raise ValueError(f"--val-every and --val-episodes: expected >= 0 and >= 1, got "
+                         f"{val_every}, {val_episodes}")
     bc_manifest = read_manifest(bc_run)
     if bc_manifest.get("kind") != "bc":
         raise RunError(f"{bc_run / 'manifest.json'}: kind {bc_manifest.get('kind')!r}, expected "
@@ -227,10 +237,17 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     if tensorboard:
         formats.append(make_output_format("tensorboard", str(out / TENSORBOARD_DIR)))
     model.set_logger(Logger(str(out), formats))
+    validation = None
+    if val_every:
+        validation = OnlineValidation(out, val_every, val_episodes, {
+            "scenario": scenario, "overrides": overrides,
+            "self_memory": init_config.use_self_memory})
     callbacks = CallbackList([
         PhaseThreads(),  # first: the BC term's steps at rollout end get the update's threads
         CheckpointCallback(max(checkpoint_every // n_envs, 1), str(ckpt_dir), name_prefix="ppo"),
         BCAnchor(bc_coef, library),
+        RolloutMix(library),
+        *([validation] if validation is not None else []),
         TqdmCallback(steps, progress),
     ])
     t0 = time.perf_counter()
@@ -266,6 +283,11 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
                 "trainable": trainable, "gamma": gamma, "gae_lambda": gae_lambda},
         "trigger_threshold": threshold,
         "tensorboard": TENSORBOARD_DIR if tensorboard else None,
+        "validation": None if validation is None else {
+            "every": val_every, "episodes": val_episodes, "first_seed": VALIDATION_SEED,
+            "best_reward": validation.best,
+            "best_steps": max(validation.history, key=lambda h: h["reward"])["steps"],
+            "evaluations": len(validation.history)},
         "wall_seconds": wall, "steps_per_second": (model.num_timesteps - done_before) / wall
         if wall > 0 else None, "lobby_sim_version": __version__,
         "torch_version": torch.__version__,

@@ -1,4 +1,7 @@
-"""SB3 callbacks of PPO fine-tuning: thread counts per phase, the BC anchor term, a progress bar."""
+"""SB3 callbacks of PPO fine-tuning: threads per phase, BC anchor, rollout mix, progress bar.
+
+The rollout mix is what the rollouts' actions were (trigger rate, category shares).
+"""
 
 from __future__ import annotations
 
@@ -8,7 +11,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from lobby_sim.actions import ActionLibrary
+from lobby_sim.actions import CATEGORIES, ActionLibrary
 from policies.model.losses import tfvt_loss
 from policies.train.ppo_policy import TFVTActorCriticPolicy
 
@@ -117,6 +120,41 @@ class BCAnchor(BaseCallback):
             policy.optimizer.zero_grad()
             (self.coef * loss).backward()
             policy.optimizer.step()
+
+
+class RolloutMix(BaseCallback):
+    """Log what each rollout's actions were: the signals of a policy collapsing.
+
+    Per rollout, to SB3's logger: ``rollout/trigger_rate`` (chosen non-NULL actions per env-step;
+    while the robot is busy the env ignores them, so this is the policy's will, not its acts)
+    and ``rollout/category_<name>`` (each category's share of the chosen actions). A policy
+    drifting to never greeting shows as a trigger rate falling to 0; one that learned a single
+    reply shows as one category's share going to 1. (SB3 logs the value loss and explained
+    variance itself, under ``train/``.)
+    """
+
+    def __init__(self, library: ActionLibrary):
+        super().__init__()
+        self.category_ids = np.asarray(library.category_ids)
+        self._ids: list[np.ndarray] = []
+
+    def _on_rollout_start(self) -> None:
+        self._ids = []
+
+    def _on_step(self) -> bool:
+        self._ids.append(np.asarray(self.locals["actions"])[:, 0].copy())
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if not self._ids:
+            return
+        ids = np.concatenate(self._ids)
+        chosen = ids[ids != 0]
+        self.logger.record("rollout/trigger_rate", chosen.size / ids.size)
+        cats = np.bincount(self.category_ids[chosen], minlength=len(CATEGORIES))
+        for name, count in zip(CATEGORIES, cats):
+            self.logger.record(f"rollout/category_{name}",
+                               count / chosen.size if chosen.size else 0.0)
 
 
 class TqdmCallback(BaseCallback):

@@ -331,3 +331,40 @@ def test_finetune_logs_to_tensorboard_as_well_as_csv(tiny_bc_run, tmp_path):
     steps = [e.step for e in events.Scalars("train/value_loss")]
     assert steps == [int(r["time/total_timesteps"]) for r in rows
                      if r.get("train/value_loss", "") != ""]
+
+
+def test_online_validation_keeps_the_best_policy_and_logs_what_rollouts_did(tiny_bc_run,
+                                                                            tmp_path):
+    import csv
+    import json
+
+    from stable_baselines3 import PPO
+
+    from envs.vector import LobbyVectorEnv
+    from policies.train.finetune import finetune
+    from policies.train.online_validation import VALIDATION_SEED, score_episodes
+
+    out = tmp_path / "ft_val"
+    m = finetune(tiny_bc_run, "a_lobby", 96, 1, out, overrides=SMALL, n_steps=32,
+                 batch_size=32, checkpoint_every=96, progress=False, val_every=32,
+                 val_episodes=2)
+    history = json.loads((out / "validation.json").read_text())
+    # At the start (the BC policy), after each of the 3 updates (the last at the end).
+    assert [h["steps"] for h in history] == [0, 32, 64, 96]
+    best = max(history, key=lambda h: h["reward"])
+    assert m["validation"]["best_reward"] == best["reward"]
+    assert m["validation"]["best_steps"] == best["steps"]
+    assert m["validation"]["first_seed"] == VALIDATION_SEED
+    # best_val.zip is the policy that scored best: scoring it again gives its reward.
+    model = PPO.load(out / "best_val.zip", device="cpu")
+    vec = LobbyVectorEnv(2, copy=False, overrides=SMALL)
+    again = score_episodes(vec, lambda o: model.predict(o, deterministic=True)[0],
+                           VALIDATION_SEED)
+    assert again["reward"] == pytest.approx(best["reward"])
+    with open(out / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    keys = set(rows[0])
+    assert {"val/reward", "val/success", "val/annoyance", "rollout/trigger_rate",
+            "rollout/category_greet"} <= keys
+    rates = [float(r["rollout/trigger_rate"]) for r in rows if r["rollout/trigger_rate"]]
+    assert rates and all(0.0 <= x <= 1.0 for x in rates)
