@@ -14,6 +14,11 @@ visitors / receptive visitors who reached the social zone), ``val/annoyance`` (a
 / responses) and ``val/trigger_rate`` (started actions per step) to SB3's logger (the run's CSV,
 and TensorBoard with ``--tensorboard``), appends them to ``validation.json``, and saves the
 policy as ``best_val.zip`` whenever the mean reward is the best so far.
+
+Before the first evaluation the scripted expert and the reactive (wake-word) policy are scored
+on the same validation episodes once: they are the curve's reference lines, with the BC start
+(the first evaluation). ``validation.png`` draws reward, success and annoyance against env-steps
+with those three lines, and TensorBoard gets them as ``val_ref/<policy>_<score>``.
 """
 
 from __future__ import annotations
@@ -27,7 +32,8 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from envs.vector import LobbyVectorEnv
-from lobby_sim.atomic_write import atomic_path, save_json
+from lobby_sim.atomic_write import atomic_path, save_figure, save_json
+from lobby_sim.reactive import ReactivePolicy
 from lobby_sim.responses import is_receptive
 
 VALIDATION_SEED = 600_000
@@ -37,27 +43,34 @@ BEST_FILE = "best_val.zip"
 """The policy of the best validation reward, in the run folder."""
 
 HISTORY_FILE = "validation.json"
-"""Every validation's scores, in the run folder."""
+"""Every validation's scores and the reference policies', in the run folder."""
+
+CURVE_FILE = "validation.png"
+"""Reward, success and annoyance against env-steps, with the reference lines."""
+
+SCORES = ("reward", "success", "annoyance", "trigger_rate")
+"""What a validation measures (:func:`score_episodes`)."""
 
 
 def score_episodes(vec: LobbyVectorEnv, act, seed: int) -> dict[str, float]:
-    """Run one whole episode in each lobby of ``vec`` with ``act(obs) -> actions``; its scores.
+    """Run one whole episode in each lobby of ``vec`` with ``act(obs, info)``; its scores.
 
     Args:
         vec: the lobbies (in-process), reset here with ``seed`` (lobby i: ``seed + i``).
-        act: the batched policy, ``(B, ...)`` observations to ``(B, 1 + M)`` actions.
+        act: the batched policy: ``(B, ...)`` observations and the vector info to
+            ``(B, 1 + M)`` actions.
         seed: the first episode's seed.
 
     Returns:
         ``reward`` (mean episode reward), ``success``, ``annoyance`` and ``trigger_rate``
         (NaN where nothing was there to count).
     """
-    obs, _ = vec.reset(seed=seed)
+    obs, info = vec.reset(seed=seed)
     steps = vec.episode_steps
     reward = np.zeros(vec.num_envs)
     responses = annoyed = started = 0
     for _ in range(steps):
-        obs, r, _, _, info = vec.step(act(obs))
+        obs, r, _, _, info = vec.step(act(obs, info))
         reward += r
         for per_lobby in info["responses"]:
             responses += len(per_lobby)
@@ -73,6 +86,43 @@ def score_episodes(vec: LobbyVectorEnv, act, seed: int) -> dict[str, float]:
     return {"reward": float(reward.mean()), "success": ratio(engaged, len(receptive)),
             "annoyance": ratio(annoyed, responses),
             "trigger_rate": started / (steps * vec.num_envs)}
+
+
+def reference_policies(vec: LobbyVectorEnv, seed: int) -> dict[str, Any]:
+    """The reference lines' batched policies on ``vec``: the expert and the reactive policy."""
+    first = vec.envs[0]
+    reactive = [ReactivePolicy(first.library, np.random.default_rng([seed + i, 4]),
+                               first.cfg.sensor.max_tokens) for i in range(vec.num_envs)]
+
+    def answer(obs, info):
+        return np.stack([pol.act(env.last_snapshot, env.last_frame.person_ids,
+                                 env.last_frame.classes) for pol, env in zip(reactive, vec.envs)])
+
+    return {"expert": lambda obs, info: info["expert_action"], "reactive": answer}
+
+
+def plot_curve(evaluations: list[dict[str, float]], references: dict[str, dict[str, float]],
+               path: Path) -> None:
+    """Reward, success and annoyance against env-steps, with BC start, reactive and expert."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [e["steps"] for e in evaluations]
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))
+    lines = {"BC start": evaluations[0], **references}
+    styles = {"BC start": ":", "reactive": "--", "expert": "-."}
+    for ax, key in zip(axes, ("reward", "success", "annoyance")):
+        ax.plot(steps, [e[key] for e in evaluations], "o-", color="C0", label="PPO")
+        for k, (name, ref) in enumerate(lines.items()):
+            ax.axhline(ref[key], linestyle=styles[name], color=f"C{k + 1}", label=name)
+        ax.set_xlabel("env-steps")
+        ax.set_title(f"validation {key}")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=100)
+    plt.close(fig)
 
 
 class OnlineValidation(BaseCallback):
@@ -96,6 +146,7 @@ class OnlineValidation(BaseCallback):
         self.out, self.every, self.episodes, self.seed = Path(out), every, episodes, seed
         self.env_kwargs = dict(env_kwargs)
         self.history: list[dict[str, float]] = []
+        self.references: dict[str, dict[str, float]] = {}
         self.best: float = -math.inf
         self._next = 0
         self._vec: LobbyVectorEnv | None = None
@@ -103,7 +154,8 @@ class OnlineValidation(BaseCallback):
     def _on_training_start(self) -> None:
         path = self.out / HISTORY_FILE
         if path.is_file():  # a resumed run keeps its earlier validations and best
-            self.history = json.loads(path.read_text())
+            saved = json.loads(path.read_text())
+            self.history, self.references = saved["evaluations"], saved["references"]
             self.best = max((h["reward"] for h in self.history), default=-math.inf)
         self._next = self.num_timesteps if not self.history else (
             self.history[-1]["steps"] + self.every)
@@ -126,23 +178,31 @@ class OnlineValidation(BaseCallback):
         """Score the current policy now; log, record and keep it if it is the best."""
         if self._vec is None:
             self._vec = LobbyVectorEnv(self.episodes, copy=False, **self.env_kwargs)
+        if not self.references:
+            self.references = {name: score_episodes(self._vec, act, self.seed) for name, act in
+                               reference_policies(self._vec, self.seed).items()}
         policy = self.model.policy
         was_training = policy.training
         policy.set_training_mode(False)
         try:
             scores = score_episodes(
-                self._vec, lambda obs: self.model.predict(obs, deterministic=True)[0],
+                self._vec, lambda obs, info: self.model.predict(obs, deterministic=True)[0],
                 self.seed)
         finally:
             policy.set_training_mode(was_training)
         scores["steps"] = int(self.num_timesteps)
         self.history.append(scores)
-        for k in ("reward", "success", "annoyance", "trigger_rate"):
+        for k in SCORES:
             self.logger.record(f"val/{k}", scores[k])
+            for name, ref in self.references.items():  # flat lines beside the curve
+                self.logger.record(f"val_ref/{name}_{k}", ref[k])
         if scores["reward"] > self.best:
             self.best = scores["reward"]
             with atomic_path(self.out / BEST_FILE) as tmp:
                 self.model.save(tmp)
-        save_json(self.out / HISTORY_FILE, self.history, indent=1)
+        save_json(self.out / HISTORY_FILE, {"first_seed": self.seed, "episodes": self.episodes,
+                                            "references": self.references,
+                                            "evaluations": self.history}, indent=1)
+        plot_curve(self.history, self.references, self.out / CURVE_FILE)
         self._next = self.num_timesteps + self.every
         return scores

@@ -348,7 +348,9 @@ def test_online_validation_keeps_the_best_policy_and_logs_what_rollouts_did(tiny
     m = finetune(tiny_bc_run, "a_lobby", 96, 1, out, overrides=SMALL, n_steps=32,
                  batch_size=32, checkpoint_every=96, progress=False, val_every=32,
                  val_episodes=2)
-    history = json.loads((out / "validation.json").read_text())
+    saved = json.loads((out / "validation.json").read_text())
+    history, refs = saved["evaluations"], saved["references"]
+    assert set(refs) == {"expert", "reactive"} and (out / "validation.png").is_file()
     # At the start (the BC policy), after each of the 3 updates (the last at the end).
     assert [h["steps"] for h in history] == [0, 32, 64, 96]
     best = max(history, key=lambda h: h["reward"])
@@ -358,13 +360,33 @@ def test_online_validation_keeps_the_best_policy_and_logs_what_rollouts_did(tiny
     # best_val.zip is the policy that scored best: scoring it again gives its reward.
     model = PPO.load(out / "best_val.zip", device="cpu")
     vec = LobbyVectorEnv(2, copy=False, overrides=SMALL)
-    again = score_episodes(vec, lambda o: model.predict(o, deterministic=True)[0],
+    again = score_episodes(vec, lambda o, i: model.predict(o, deterministic=True)[0],
                            VALIDATION_SEED)
     assert again["reward"] == pytest.approx(best["reward"])
     with open(out / "progress.csv") as f:
         rows = list(csv.DictReader(f))
     keys = set(rows[0])
     assert {"val/reward", "val/success", "val/annoyance", "rollout/trigger_rate",
-            "rollout/category_greet"} <= keys
+            "rollout/category_greet", "val_ref/expert_reward"} <= keys
     rates = [float(r["rollout/trigger_rate"]) for r in rows if r["rollout/trigger_rate"]]
     assert rates and all(0.0 <= x <= 1.0 for x in rates)
+
+
+def test_the_reference_policies_score_as_expected_on_validation_episodes():
+    from envs.vector import LobbyVectorEnv
+    from policies.train.online_validation import (
+        VALIDATION_SEED,
+        reference_policies,
+        score_episodes,
+    )
+
+    vec = LobbyVectorEnv(2, copy=False, overrides={**SMALL, "episode.seconds": 30.0})
+    scores = {name: score_episodes(vec, act, VALIDATION_SEED)
+              for name, act in reference_policies(vec, VALIDATION_SEED).items()}
+    # The expert greets receptive visitors; the reactive policy only answers a wake word.
+    assert scores["expert"]["success"] > scores["reactive"]["success"]
+    assert scores["expert"]["trigger_rate"] > 0
+    assert scores["expert"]["reward"] > scores["reactive"]["reward"]
+    again = score_episodes(vec, reference_policies(vec, VALIDATION_SEED)["expert"],
+                           VALIDATION_SEED)
+    assert again == scores["expert"]  # seeded: the same episodes, the same scores
