@@ -132,6 +132,9 @@ def make_vec(scenario: str, n_envs: int, seed: int, overrides: dict[str, Any],
                         vec_env_kwargs=kwargs, env_kwargs=env_kwargs)
 
 
+LAST_MODEL = "tfvt_last.pt"
+"""With online validation: the last policy's TFVT (``tfvt_finetuned.pt`` is the best one's)."""
+
 TENSORBOARD_DIR = "tensorboard"
 """Folder of the run where ``tensorboard=True`` writes the event files."""
 
@@ -173,14 +176,15 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
 
     ``val_every`` > 0 scores the policy every that many env-steps on ``val_episodes`` validation
     episodes of its own seeds and keeps the best as ``best_val.zip``
-    (:mod:`policies.train.online_validation`); every rollout logs its trigger rate and category
+    (:mod:`policies.train.online_validation`); ``tfvt_finetuned.pt`` is then that best policy's
+    model and ``tfvt_last.pt`` the last one's. Every rollout logs its trigger rate and category
     mix (:class:`policies.train.ppo_callbacks.RolloutMix`).
     """
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import Logger, make_output_format
     from stable_baselines3.common.utils import set_random_seed
 
-    from policies.train.online_validation import VALIDATION_SEED, OnlineValidation
+    from policies.train.online_validation import BEST_FILE, VALIDATION_SEED, OnlineValidation
     from policies.train.ppo_callbacks import BCAnchor, PhaseThreads, RolloutMix
     from policies.train.ppo_policy import IndexedRolloutBuffer, TFVTActorCriticPolicy
 
@@ -266,7 +270,14 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     wall = time.perf_counter() - t0
     with atomic_path(out / "policy.zip") as tmp:
         model.save(tmp)
-    model.policy.tfvt.save_checkpoint(out / "tfvt_finetuned.pt")
+    if validation is None:
+        model.policy.tfvt.save_checkpoint(out / "tfvt_finetuned.pt")
+    else:
+        # Selected on validation: the run's model (what evaluate-online and visualize load) is
+        # the best-scoring policy; the last one is kept beside it.
+        model.policy.tfvt.save_checkpoint(out / LAST_MODEL)
+        PPO.load(out / BEST_FILE, device="cpu").policy.tfvt.save_checkpoint(
+            out / "tfvt_finetuned.pt")
     from lobby_sim import __version__
 
     manifest = {
@@ -287,7 +298,8 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
             "every": val_every, "episodes": val_episodes, "first_seed": VALIDATION_SEED,
             "best_reward": validation.best,
             "best_steps": max(validation.history, key=lambda h: h["reward"])["steps"],
-            "evaluations": len(validation.history)},
+            "evaluations": len(validation.history),
+            "selected": "tfvt_finetuned.pt is best_val.zip's model; tfvt_last.pt the last"},
         "wall_seconds": wall, "steps_per_second": (model.num_timesteps - done_before) / wall
         if wall > 0 else None, "lobby_sim_version": __version__,
         "torch_version": torch.__version__,

@@ -357,6 +357,11 @@ def test_online_validation_keeps_the_best_policy_and_logs_what_rollouts_did(tiny
     assert m["validation"]["best_reward"] == best["reward"]
     assert m["validation"]["best_steps"] == best["steps"]
     assert m["validation"]["first_seed"] == VALIDATION_SEED
+    # The run's model is the selected one; the last is kept beside it.
+    best_tfvt = TFVT.from_checkpoint(out / "tfvt_finetuned.pt").state_dict()
+    best_ppo = PPO.load(out / "best_val.zip", device="cpu").policy.tfvt.state_dict()
+    assert all(torch.equal(best_tfvt[k], best_ppo[k]) for k in best_tfvt)
+    assert (out / "tfvt_last.pt").is_file()
     # best_val.zip is the policy that scored best: scoring it again gives its reward.
     model = PPO.load(out / "best_val.zip", device="cpu")
     vec = LobbyVectorEnv(2, copy=False, overrides=SMALL)
