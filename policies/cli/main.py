@@ -355,7 +355,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
                  gamma=args.gamma, gae_lambda=args.gae_lambda, overwrite=args.overwrite,
                  command=_command_line(args), ray=args.ray, envs_per_actor=args.envs_per_actor,
                  tensorboard=args.tensorboard, vec_env=args.vec_env,
-                 val_every=args.val_every, val_episodes=args.val_episodes)
+                 val_every=args.val_every, val_episodes=args.val_episodes,
+                 kl_coef=args.kl_coef, kl_target=args.kl_target)
     print(f"{args.out}: {m['steps']} steps in {m['wall_seconds']:.0f} s "
           f"({m['steps_per_second']:.1f} steps/s)")
     return 0
@@ -620,6 +621,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of PPO and the environments")
     p.add_argument("--bc-coef", type=float, default=0.5,
                    help="weight of a BC term that keeps the policy near the expert")
+    p.add_argument("--kl-coef", type=float, default=0.0,
+                   help="weight of a KL penalty to the BC start, after each rollout (0: off)")
+    p.add_argument("--kl-target", type=_positive_float, default=None,
+                   help="adapt --kl-coef toward this KL to the BC start, in nats (default: "
+                        "fixed coefficient)")
     p.add_argument("--n-steps", type=int, default=256, help="PPO rollout length per env")
     p.add_argument("--lr", type=_positive_float, default=1e-4, help="PPO learning rate")
     p.add_argument("--temperature", type=_positive_float, default=0.5,

@@ -157,8 +157,8 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
              action_sampling: str = "category", trainable: str = "heads", gamma: float = 0.98,
              gae_lambda: float = 0.9, overwrite: bool = False, ray: str | None = None,
              envs_per_actor: int = 1, tensorboard: bool = False,
-             vec_env: str = "native", val_every: int = 0, val_episodes: int = 8
-             ) -> dict[str, Any]:
+             vec_env: str = "native", val_every: int = 0, val_episodes: int = 8,
+             kl_coef: float = 0.0, kl_target: float | None = None) -> dict[str, Any]:
     """PPO fine-tuning from a BC run; returns the manifest (see the module docstring).
 
     The policy acts at the BC run's operating point H (its max-F1 threshold on validation
@@ -179,13 +179,17 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     (:mod:`policies.train.online_validation`); ``tfvt_finetuned.pt`` is then that best policy's
     model and ``tfvt_last.pt`` the last one's. Every rollout logs its trigger rate and category
     mix (:class:`policies.train.ppo_callbacks.RolloutMix`).
+
+    ``kl_coef`` > 0 adds a KL penalty to the BC start after each rollout, beside (or, with
+    ``bc_coef=0``, instead of) the BC term; ``kl_target`` (nats) adapts its coefficient
+    (:class:`policies.train.ppo_callbacks.KLAnchor`).
     """
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import Logger, make_output_format
     from stable_baselines3.common.utils import set_random_seed
 
     from policies.train.online_validation import BEST_FILE, VALIDATION_SEED, OnlineValidation
-    from policies.train.ppo_callbacks import BCAnchor, PhaseThreads, RolloutMix
+    from policies.train.ppo_callbacks import BCAnchor, KLAnchor, PhaseThreads, RolloutMix
     from policies.train.ppo_policy import IndexedRolloutBuffer, TFVTActorCriticPolicy
 
     if tensorboard:
@@ -208,6 +212,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     # The BC run's operating point in this lobby; a run without validation data is an error
     # here, not 0.5 (the policy would act at a threshold nobody chose).
     threshold = operating_threshold(bc_run, scenario, manifest=bc_manifest)
+    kl_anchor = KLAnchor(kl_coef, out / "bc_init.pt", kl_target)  # validates before the claim
     check_run_folder(out, resume=resume, overwrite=overwrite)
     claim_run_folder(out, overwrite=overwrite, command=command)
     init = out / "bc_init.pt"
@@ -250,6 +255,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
         PhaseThreads(),  # first: the BC term's steps at rollout end get the update's threads
         CheckpointCallback(max(checkpoint_every // n_envs, 1), str(ckpt_dir), name_prefix="ppo"),
         BCAnchor(bc_coef, library),
+        kl_anchor,
         RolloutMix(library),
         *([validation] if validation is not None else []),
         TqdmCallback(steps, progress),
@@ -290,6 +296,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
                      else {"ray": None, "vec_env": vec_env}),
         "ppo": {"n_steps": n_steps, "batch_size": batch_size, "n_epochs": n_epochs, "lr": lr,
                 "ent_coef": ent_coef, "clip_range": clip_range, "bc_coef": bc_coef,
+                "kl_coef": kl_coef, "kl_target": kl_target, "kl_coef_final": kl_anchor.coef,
                 "trigger_temperature": trigger_temperature, "action_sampling": action_sampling,
                 "trainable": trainable, "gamma": gamma, "gae_lambda": gae_lambda},
         "trigger_threshold": threshold,

@@ -1,4 +1,4 @@
-"""SB3 callbacks of PPO fine-tuning: threads per phase, BC anchor, rollout mix, progress bar.
+"""PPO fine-tuning callbacks: threads per phase, BC and KL anchors, rollout mix, progress bar.
 
 The rollout mix is what the rollouts' actions were (trigger rate, category shares).
 """
@@ -120,6 +120,75 @@ class BCAnchor(BaseCallback):
             policy.optimizer.zero_grad()
             (self.coef * loss).backward()
             policy.optimizer.step()
+
+
+def adapted_kl_coef(coef: float, kl: float, target: float) -> float:
+    """PPO's adaptive-KL rule: x2 above 1.5 x ``target`` nats, /2 below ``target`` / 1.5."""
+    if kl > 1.5 * target:
+        return coef * 2.0
+    if kl < target / 1.5:
+        return coef / 2.0
+    return coef
+
+
+class KLAnchor(BaseCallback):
+    """Keeps PPO near the behaviour-cloned policy with a KL penalty to it.
+
+    After each rollout, ``steps`` gradient steps of ``coef`` x KL(π || π_BC) (nats,
+    :func:`policies.train.ppo_policy.kl_divergence`) on batches of the rollout's observations,
+    where π_BC is the policy on the BC checkpoint's weights at the same threshold and
+    temperature. Unlike the BC term it needs no expert label and weighs every step as the
+    rollout visits it, so it holds the trigger rate where BC put it on the states the policy
+    now reaches (a policy drifting to silence pays for it on every step it stays silent).
+
+    With ``target`` (nats) the coefficient adapts as in PPO's adaptive-KL variant (Schulman et
+    al. 2017, eq. 8): measured KL above 1.5 x target doubles it, below target / 1.5 halves it.
+    Logs ``train/kl_to_bc`` (the rollout's mean KL before the steps) and ``train/kl_coef``.
+    ``coef=0`` disables it. On ``resume`` an adaptive coefficient restarts from ``coef``.
+    """
+
+    def __init__(self, coef: float, reference: str | os.PathLike[str], target: float | None = None,
+                 steps: int = 2, batch_size: int = 64):
+        super().__init__()
+        if coef < 0:
+            raise ValueError(f"kl_coef: expected >= 0, got {coef}")
+        if target is not None and target <= 0:
+            raise ValueError(f"kl_target: expected > 0 nats (or none), got {target}")
+        self.coef, self.target, self.steps, self.batch_size = float(coef), target, steps, batch_size
+        self.reference_path = reference
+        self.last_kl: float | None = None
+
+    def _on_training_start(self) -> None:
+        from policies.model.tfvt import TFVT
+
+        self.reference = TFVT.from_checkpoint(self.reference_path).eval()
+        self.reference.requires_grad_(False)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.coef <= 0:
+            return
+        buf = self.model.rollout_buffer
+        policy: TFVTActorCriticPolicy = self.model.policy
+        rows = buf.buffer_size * buf.n_envs
+        rng = np.random.default_rng(self.num_timesteps)
+        kls = []
+        for _ in range(self.steps):
+            flat = rng.choice(rows, min(self.batch_size, rows), replace=False)
+            t, env = np.divmod(flat, buf.n_envs)
+            obs = {k: torch.as_tensor(v[t, env]) for k, v in buf.observations.items()}
+            kl = policy.kl_to(self.reference, obs).mean()
+            kls.append(float(kl.detach()))
+            policy.optimizer.zero_grad()
+            (self.coef * kl).backward()
+            policy.optimizer.step()
+        self.last_kl = kls[0]
+        self.logger.record("train/kl_to_bc", self.last_kl)
+        self.logger.record("train/kl_coef", self.coef)
+        if self.target is not None:
+            self.coef = adapted_kl_coef(self.coef, self.last_kl, self.target)
 
 
 class RolloutMix(BaseCallback):

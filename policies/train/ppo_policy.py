@@ -193,6 +193,22 @@ class TFVTDistribution(Distribution):
         return actions, self.log_prob(actions)
 
 
+def kl_divergence(p: TFVTDistribution, q: TFVTDistribution) -> Tensor:
+    """(B,) KL(p || q) of two policies' joint (choice, target bits) distributions, in nats.
+
+    The choice part (NULL, then an action id or a category, as the distributions sample) is
+    exact; the target bits count only when an action is chosen, so theirs is weighted by p's
+    probability of acting, as :meth:`TFVTDistribution.entropy` weights their entropy.
+    """
+    prob = p.choice_logp.exp()
+    kl_choice = (prob * (p.choice_logp - q.choice_logp)).sum(1)
+    pb, qb = torch.sigmoid(p.target_logits), q.target_logits
+    # Bernoulli KL(pb || qb) = BCE(q's logits, pb) - H(pb), per bit.
+    kl_bits = (F.binary_cross_entropy_with_logits(qb, pb, reduction="none")
+               - F.binary_cross_entropy_with_logits(p.target_logits, pb, reduction="none"))
+    return kl_choice + (1.0 - prob[:, 0]) * (kl_bits * p.target_mask).sum(1)
+
+
 TRAINABLE: dict[str, frozenset[str] | None] = {
     "all": None,
     "heads": frozenset({"trigger_head", "target_head", "action_ffn", "expression_emb",
@@ -430,6 +446,27 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
         dist = TFVTDistribution(out, self.trigger_threshold, self.trigger_temperature,
                                 self.groups, self.action_sampling)
         return dist, self.value_head(out.pooled.detach())
+
+    def kl_to(self, reference: TFVT, obs: dict[str, Tensor]) -> Tensor:
+        """(B,) KL(this policy || the same policy built on ``reference``'s weights), nats.
+
+        ``reference`` is a TFVT of the same shapes (the BC start); it acts at this policy's
+        threshold, temperature and sampling. Gradients flow into this policy only. With the
+        transformer fixed (``trainable`` heads or actions) both share its encoding.
+        """
+        x = self._obs({k: v for k, v in obs.items() if k != SAMPLE_KEY})
+        if TRAINABLE[self.trainable] is None:
+            out = self.tfvt(x, trim=self.trim)
+            with torch.no_grad():
+                ref = reference(x, trim=self.trim)
+        else:
+            with torch.no_grad():
+                enc = self.tfvt.encode(x, trim=self.trim)
+                ref = reference.heads(enc)
+            out = self.tfvt.heads(enc)
+        args = (self.trigger_threshold, self.trigger_temperature, self.groups,
+                self.action_sampling)
+        return kl_divergence(TFVTDistribution(out, *args), TFVTDistribution(ref, *args))
 
     def forward(self, obs, deterministic: bool = False):  # noqa: D102
         dist, values = self._run(obs)

@@ -395,3 +395,84 @@ def test_the_reference_policies_score_as_expected_on_validation_episodes():
     again = score_episodes(vec, reference_policies(vec, VALIDATION_SEED)["expert"],
                            VALIDATION_SEED)
     assert again == scores["expert"]  # seeded: the same episodes, the same scores
+
+
+def test_kl_to_the_bc_policy_is_zero_at_the_start_and_its_gradient_pulls_back(checkpoint):
+    from stable_baselines3 import PPO
+
+    from policies.train.ppo_policy import (
+        TRAINABLE,
+        TFVTActorCriticPolicy,
+        TFVTDistribution,
+        kl_divergence,
+    )
+
+    path, bc = checkpoint
+    env = make_env(1)
+    kwargs = {"bc_checkpoint": str(path), "trainable": "heads", "action_sampling": "category",
+              "trigger_threshold": 0.45, "groups": GROUPS}
+    policy = PPO(TFVTActorCriticPolicy, env, n_steps=32, batch_size=32, seed=0, device="cpu",
+                 policy_kwargs=kwargs).policy
+    env.close()
+    reference = TFVT.from_checkpoint(path).eval()
+    obs = random_obs(6, persons=3, seed=1, empty_last=(5,))
+    with torch.no_grad():
+        assert policy.kl_to(reference, obs).abs().max() < 1e-5
+        # The choice part is the categorical KL of the choice distributions.
+        out, ref = bc(obs), reference(obs)
+        out.trigger_logit.add_(1.5)
+        p, q = (TFVTDistribution(o, 0.45, 1.0, GROUPS, "category") for o in (out, ref))
+        want = torch.distributions.kl_divergence(
+            torch.distributions.Categorical(logits=p.choice_logp),
+            torch.distributions.Categorical(logits=q.choice_logp))
+        kl = kl_divergence(p, q)
+        assert (kl >= want - 1e-6).all() and kl[5] == pytest.approx(0.0, abs=1e-6)
+        same_bits = TFVTDistribution(ref._replace(trigger_logit=out.trigger_logit), 0.45, 1.0,
+                                     GROUPS, "category")
+        torch.testing.assert_close(kl_divergence(same_bits, q), want)
+        # A policy drifted to silence: its trigger head's bias pushed far down.
+        policy.tfvt.trigger_head.bias.sub_(4.0)
+        drifted = float(policy.kl_to(reference, obs).mean())
+    assert drifted > 0.05
+    opt = torch.optim.Adam([q for q in policy.parameters() if q.requires_grad], lr=0.05)
+    for _ in range(40):
+        opt.zero_grad()
+        policy.kl_to(reference, obs).mean().backward()
+        opt.step()
+    with torch.no_grad():
+        assert float(policy.kl_to(reference, obs).mean()) < 0.2 * drifted
+    heads, ref_state = TRAINABLE["heads"], reference.state_dict()
+    trunk = {k: v for k, v in policy.tfvt.state_dict().items() if k.split(".")[0] not in heads}
+    assert trunk and all(torch.equal(v, ref_state[k]) for k, v in trunk.items())  # never moved
+
+
+def test_adaptive_kl_coefficient_follows_ppos_rule():
+    from policies.train.ppo_callbacks import KLAnchor, adapted_kl_coef
+
+    assert adapted_kl_coef(0.1, 0.031, 0.02) == pytest.approx(0.2)
+    assert adapted_kl_coef(0.1, 0.012, 0.02) == pytest.approx(0.05)
+    assert adapted_kl_coef(0.1, 0.02, 0.02) == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="kl_target"):
+        KLAnchor(0.1, "bc.pt", target=0.0)
+    with pytest.raises(ValueError, match="kl_coef"):
+        KLAnchor(-1.0, "bc.pt")
+
+
+def test_finetune_with_a_kl_penalty_logs_it_and_records_the_coefficient(tiny_bc_run, tmp_path):
+    import csv
+
+    from policies.train.finetune import finetune
+
+    out = tmp_path / "ft_kl"
+    m = finetune(tiny_bc_run, "a_lobby", 64, 1, out, overrides=SMALL, n_steps=32,
+                 batch_size=32, checkpoint_every=64, progress=False, bc_coef=0.0,
+                 kl_coef=0.5, kl_target=1e-9)
+    with open(out / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    kls = [float(r["train/kl_to_bc"]) for r in rows if r.get("train/kl_to_bc")]
+    coefs = [float(r["train/kl_coef"]) for r in rows if r.get("train/kl_coef")]
+    assert len(kls) == 2 and kls[0] == pytest.approx(0.0, abs=1e-6)  # rollout 1: still BC
+    assert kls[1] > 0.0  # after a PPO update the policy has moved
+    # KL 0 < target / 1.5 halves the coefficient; then KL > 1.5 x target doubles it.
+    assert coefs == [pytest.approx(0.5), pytest.approx(0.25)]
+    assert m["ppo"]["kl_coef"] == 0.5 and m["ppo"]["kl_coef_final"] == pytest.approx(0.5)
