@@ -62,12 +62,15 @@ def run_episode(env, policy, reset_hook, seed: int) -> dict[str, Any]:
     _, info = env.reset(seed=seed)
     reset_hook(seed)
     total, greetings, false_greetings, responses, annoyed = 0.0, 0, 0, 0, 0
+    terms: dict[str, float] = dict.fromkeys(info["rewards"], 0.0)
     trunc = False
     while not trunc:
         action = policy(env, info)
         snap = env.last_snapshot
         _, r, _, trunc, info = env.step(action)
         total += r
+        for k, v in info["rewards"].items():
+            terms[k] += float(v)
         ex = info["executed_action"]
         if ex["id"]:
             greetings += 1
@@ -84,7 +87,7 @@ def run_episode(env, policy, reset_hook, seed: int) -> dict[str, Any]:
     return {"seed": seed, "reward": total, "receptive": len(receptive),
             "engaged": sum(v["engaged"] for v in receptive), "greetings": greetings,
             "false_greetings": false_greetings, "responses": responses,
-            "annoyed": annoyed, "latencies": latency}
+            "annoyed": annoyed, "latencies": latency, "reward_terms": terms}
 
 
 _TASK_CACHE: dict[str, tuple] = {}
@@ -203,6 +206,22 @@ def markdown_table(results: dict[str, dict[str, tuple]]) -> str:
     return "\n".join(lines)
 
 
+def reward_terms_table(raw: dict[str, list[dict[str, Any]]]) -> str:
+    """Mean per episode of each reward term (their sum is the episode reward), per policy.
+
+    ``raw``: policy name -> its episodes (:func:`run_episode` records). Says which terms earn a
+    policy its reward, and which cost it.
+    """
+    names = list(next(iter(raw.values()))[0]["reward_terms"]) if raw else []
+    lines = ["| policy | " + " | ".join(names) + " | episode reward |",
+             "|---|" + "---:|" * (len(names) + 1)]
+    for policy, eps in raw.items():
+        means = [float(np.mean([e["reward_terms"][k] for e in eps])) for k in names]
+        lines.append(f"| {policy} | " + " | ".join(f"{m:.3f}" for m in means)
+                     + f" | {float(np.mean([e['reward'] for e in eps])):.3f} |")
+    return "\n".join(lines)
+
+
 def bar_chart(results: dict[str, dict[str, tuple]], path: str | os.PathLike[str]) -> None:
     """Success, annoyance and false-greeting rates per policy with 95% intervals (PNG)."""
     import matplotlib
@@ -249,10 +268,12 @@ def evaluate_online(policies: list[str], scenario: str, episodes: int, seed: int
     with make_executor(workers, ray) as executor:
         raw = run_many(policies, scenario, episodes, seed, overrides, threshold, progress,
                        executor)
-    results = {}
+    results, named = {}, {}
     for name, eps in raw.items():
-        results[Path(name).name if name not in BUILTIN else name] = summarise(eps)
-    table = markdown_table(results)
+        short = Path(name).name if name not in BUILTIN else name
+        results[short], named[short] = summarise(eps), eps
+    table = (markdown_table(results) + "\n\nEpisode reward by term (mean per episode):\n\n"
+             + reward_terms_table(named))
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

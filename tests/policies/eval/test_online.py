@@ -74,3 +74,24 @@ def test_reactive_serves_only_those_who_address_it_and_expert_beats_it():
     assert reactive["greetings"][0] == len(greetings)
     assert reactive["false_greeting"][0] == 0.0  # finite: there were greetings
     assert expert["success"][0] > reactive["success"][0]
+
+
+def test_episode_reward_terms_sum_to_the_reward_and_fill_their_table():
+    from policies.eval.online import reward_terms_table
+
+    over = {"sensor.feature_dim": 16, "episode.seconds": 20.0}
+    raw = {name: run_episodes(name, "a_lobby", 2, 321, overrides=over, progress=False)
+           for name in ("expert", "random")}
+    for eps in raw.values():
+        for e in eps:
+            assert set(e["reward_terms"]) == {"engage", "acknowledge", "ignore", "annoyed",
+                                              "missed", "action_cost", "no_target"}
+            assert sum(e["reward_terms"].values()) == pytest.approx(e["reward"])
+    # The random policy starts actions all the time: it pays their cost; the expert engages.
+    assert np.mean([e["reward_terms"]["action_cost"] for e in raw["random"]]) < \
+        np.mean([e["reward_terms"]["action_cost"] for e in raw["expert"]])
+    table = reward_terms_table(raw).splitlines()
+    assert len(table) == 4 and table[2].startswith("| expert |")
+    cells = table[3].strip("|").split("|")
+    assert float(cells[-1]) == pytest.approx(np.mean([e["reward"] for e in raw["random"]]),
+                                              abs=1e-3)
