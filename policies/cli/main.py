@@ -659,8 +659,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "evaluate-online", cmd_evaluate_online,
                  "simulated user study of policies")
     p.add_argument("--policy", nargs="+", required=True,
-                   help="expert, reactive, random, pretrained (the shipped TFVT), or run "
-                        "directories")
+                   help="expert, reactive, random, silent (never acts), pretrained (the "
+                        "shipped TFVT), or run directories")
     _scenario_arg(p)
     p.add_argument("--episodes", type=int, default=20, help="episodes per policy")
     p.add_argument("--seed", type=int, default=50_000, help="first episode seed (held out)")
@@ -722,7 +722,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "visualize", cmd_visualize, "record a policy in the lobby to rerun (.rrd)")
     _scenario_arg(p)
     p.add_argument("--policy", default="expert",
-                   help="expert, reactive, random, pretrained (the shipped TFVT) or a run dir")
+                   help="expert, reactive, random, silent, pretrained (the shipped TFVT) or a "
+                        "run dir")
     p.add_argument("--seconds", type=float, default=60.0, help="simulated time [s]")
     p.add_argument("--seed", type=int, default=0, help="episode seed")
     p.add_argument("--out", default="lobby.rrd",

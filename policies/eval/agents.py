@@ -1,4 +1,4 @@
-"""The policies that the online study and recordings run: expert, reactive, random, a run."""
+"""The policies the online study and recordings run: expert, reactive, random, silent, a run."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ Policy = Callable[[Any, dict], np.ndarray]
 """(env, info) -> env action."""
 
 
-BUILTIN = ("expert", "reactive", "random")
+BUILTIN = ("expert", "reactive", "random", "silent")
 """Policies without a model; a run directory or ``pretrained`` (:data:`PRETRAINED`) has one."""
 
 
@@ -28,7 +28,9 @@ the other core is busy OpenMP's waiting makes a decision 20x slower (17 ms vs 40
 
 def make_policy(name: str, env, seed: int, threshold: float | None = None, device: str = "cpu"
                 ) -> tuple[Policy, Callable[[], None]]:
-    """A policy by name (expert, reactive, random, pretrained) or run directory; its reset hook.
+    """A policy by name (expert, reactive, random, silent, pretrained) or run directory; its hook.
+
+    ``silent`` never starts an action: what a policy collapsed to never greeting earns.
 
     ``pretrained`` is the TFVT shipped with the package (:mod:`policies.train.pretrained`).
 
@@ -40,6 +42,9 @@ def make_policy(name: str, env, seed: int, threshold: float | None = None, devic
     lib, m = env.library, env.cfg.sensor.max_tokens
     if name == "expert":
         return (lambda e, info: info["expert_action"]), (lambda episode_seed=None: None)
+    if name == "silent":
+        null = np.zeros(1 + m, np.int64)
+        return (lambda e, info: null), (lambda episode_seed=None: None)
     if name == "random":
         state = {"rng": np.random.default_rng([seed, 3])}
 

@@ -95,3 +95,13 @@ def test_episode_reward_terms_sum_to_the_reward_and_fill_their_table():
     cells = table[3].strip("|").split("|")
     assert float(cells[-1]) == pytest.approx(np.mean([e["reward"] for e in raw["random"]]),
                                               abs=1e-3)
+
+
+def test_the_silent_policy_never_acts_and_pays_only_for_the_visitors_it_missed():
+    eps = run_episodes("silent", "a_lobby", 2, 321,
+                       overrides={"sensor.feature_dim": 16, "episode.seconds": 90.0})
+    for e in eps:
+        assert e["greetings"] == 0 and e["responses"] == 0
+        paid = {k for k, v in e["reward_terms"].items() if v != 0.0}
+        assert paid <= {"missed"}
+    assert sum(e["reward_terms"]["missed"] for e in eps) < 0  # someone receptive left unserved
