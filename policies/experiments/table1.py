@@ -25,7 +25,11 @@ from envs.dataset import EpisodeDataset, generate
 from lobby_sim.atomic_write import save_json, save_text
 from policies.common.provenance import provenance
 from policies.eval.offline import evaluate_run
-from policies.experiments.video_rows import format_curve, video_baseline_rows
+from policies.experiments.video_rows import (
+    format_clip_choice,
+    format_curve,
+    video_baseline_rows,
+)
 from policies.train.runs import train_run
 
 LOBBIES = ("a_lobby", "b_lobby")
@@ -110,6 +114,7 @@ class Scale:
     test_episodes: int
     epochs: int
     video_epochs: int
+    video_sweep_epochs: int = 0
     feature_dim: int = 512
     workers: int = 2
 
@@ -123,9 +128,11 @@ SCALES = {
     # About an hour and a half on 2 CPU cores (docs/table1_small.md: each row's wall time); the
     # episodes per lobby from the learning curve (docs/learning_curve.md). The video baseline
     # trains as many epochs as TFVT (issue #20: its learning curve is in the table).
-    "small": Scale(train_episodes=320, test_episodes=30, epochs=20, video_epochs=20),
+    "small": Scale(train_episodes=320, test_episodes=30, epochs=20, video_epochs=20,
+                   video_sweep_epochs=5),
     # Closer to the paper's ~3900 positives; for a GPU machine.
-    "paper": Scale(train_episodes=1200, test_episodes=200, epochs=30, video_epochs=30),
+    "paper": Scale(train_episodes=1200, test_episodes=200, epochs=30, video_epochs=30,
+                   video_sweep_epochs=5),
 }
 
 TRAIN_SEED = {"a_lobby": 0, "b_lobby": 100_000}
@@ -318,6 +325,10 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
            "validation on balanced clips of held-out training episodes, best.pt = the epoch of "
            "highest validation AP):", "", format_curve(details["R(2+1)D-style"]), ""]
           if "R(2+1)D-style" in details else []),
+        *([f"The video baseline's clip, chosen on validation ({sc.video_sweep_epochs} epochs "
+           "per candidate, max F1 over every step of the validation episodes):", "",
+           format_clip_choice(details["R(2+1)D-style"]), ""]
+          if "R(2+1)D-style" in details and sc.video_sweep_epochs > 0 else []),
         "Data (steps / expert triggers): " + "; ".join(
             f"{lob} train {counts[lob]['train']['steps']} / {counts[lob]['train']['positives']},"
             f" test {counts[lob]['test']['steps']} / {counts[lob]['test']['positives']}"

@@ -14,8 +14,13 @@ from policies.common.metrics import (
     max_f1_threshold,
     precision_recall_f1,
 )
-from policies.video.model import load_video_baseline
+from policies.video.model import VideoBaselineConfig, load_video_baseline
 from policies.video.train import train_video_baseline, video_scores
+
+CLIP_CANDIDATES: tuple[tuple[int, int], ...] = ((10, 1), (5, 1), (10, 2), (16, 2))
+"""(frames per clip, spatial downsampling) the video baseline chooses from on validation: the
+paper's 10 frames (2.5 s) at the stored 64x36 px, half and 1.6x the clip length, half the
+resolution. The first is the default (and the run folder ``video_<lobby>``)."""
 
 CURVE_KEYS = ("train_loss", "val_loss", "val_trigger_ap", "val_trigger_f1")
 """What the video baseline's learning curve keeps per epoch (validation: balanced clips)."""
@@ -44,12 +49,71 @@ def format_curve(details: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _run_name(lob: str, clip: tuple[int, int]) -> str:
+    history, downsample = clip
+    return f"video_{lob}" if clip == CLIP_CANDIDATES[0] else f"video_{lob}_h{history}_d{downsample}"
+
+
+def _config(train: EpisodeDataset, clip: tuple[int, int]) -> VideoBaselineConfig:
+    return VideoBaselineConfig(num_actions=int(train.manifest["action_library"]["size"]),
+                               history=clip[0], downsample=clip[1])
+
+
+def choose_clip(train: EpisodeDataset, tr: list[int], va: list[int], folder: Path,
+                epochs: int, seed: int, progress: bool) -> tuple[tuple[int, int], list[dict]]:
+    """The clip (frames, downsampling) of :data:`CLIP_CANDIDATES` with the best validation F1.
+
+    Each candidate trains ``epochs`` epochs (into ``folder/h<N>_d<k>``, reused when there) and
+    is scored on every step of the validation episodes ``va`` (as the threshold is chosen: the
+    test's class balance, not the balanced clips of the training curve); max F1 decides, AP
+    breaks ties. ``epochs`` 0 keeps the default without training anything.
+
+    Returns:
+        The chosen clip and one record per candidate (frames, downsample, val F1, val AP,
+        training seconds).
+    """
+    if epochs <= 0:
+        return CLIP_CANDIDATES[0], []
+    records = []
+    for clip in CLIP_CANDIDATES:
+        run = folder / f"h{clip[0]}_d{clip[1]}"
+        if not (run / "best.pt").is_file():
+            train_video_baseline(train, tr, va, run, cfg=_config(train, clip), epochs=epochs,
+                                 seed=seed, progress=progress, num_threads=2)
+        history = json.loads((run / "history.json").read_text())
+        val = video_scores(load_video_baseline(run / "best.pt"), train, va, progress=progress)
+        s, y = val["scores"], val["labels"].astype(float)
+        f1 = max_f1_threshold(s, y)[3] if y.any() else float("nan")
+        seconds = sum(h.get("train_time_s", 0.0) + h.get("val_time_s", 0.0) for h in history)
+        records.append({"frames": clip[0], "downsample": clip[1], "val_f1": float(f1),
+                        "val_ap": average_precision(s, y), "train_seconds": float(seconds)})
+    best = max(range(len(records)), key=lambda i: (
+        records[i]["val_f1"] if records[i]["val_f1"] == records[i]["val_f1"] else -1.0,
+        records[i]["val_ap"]))
+    return CLIP_CANDIDATES[best], records
+
+
+def format_clip_choice(details: dict[str, dict[str, Any]]) -> str:
+    """A markdown table of the clip candidates' validation scores, per lobby."""
+    lines = ["| lobby | frames | downsample | val F1 | val AP | train [s] | chosen |",
+             "|---|---:|---:|---:|---:|---:|---|"]
+    for lob, d in details.items():
+        for r in d.get("clip_candidates", []):
+            chosen = (r["frames"], r["downsample"]) == tuple(d["clip"])
+            lines.append(f"| {lob} | {r['frames']} | {r['downsample']} | {r['val_f1']:.3f} | "
+                         f"{r['val_ap']:.3f} | {r['train_seconds']:.0f} | "
+                         f"{'yes' if chosen else ''} |")
+    return "\n".join(lines)
+
+
 def video_baseline_rows(out: Path, data: dict[str, dict[str, Path]], scale, seed: int,
                         progress: bool) -> tuple[dict, dict]:
-    """Train, threshold and score the video baseline for each lobby.
+    """Choose the clip, train, threshold and score the video baseline for each lobby.
 
-    It is trained per lobby (it sees only its lobby's clips), thresholded at max F1 on
-    validation episodes, and scored on the held-out test episodes.
+    It is trained per lobby (it sees only its lobby's clips): the clip length and resolution
+    are chosen on validation (:func:`choose_clip`, ``scale.video_sweep_epochs`` each), then the
+    chosen clip trains ``scale.video_epochs``, is thresholded at max F1 on the validation
+    episodes, and scored on the held-out test episodes.
 
     Returns:
         ``({("R(2+1)D-style", "-"): {lobby: metrics}}, details)``.
@@ -58,11 +122,14 @@ def video_baseline_rows(out: Path, data: dict[str, dict[str, Path]], scale, seed
     details: dict[str, Any] = {}
     for lob, splits in data.items():
         train = EpisodeDataset(splits["train"], verify=False)
-        run = out / "runs" / f"video_{lob}"
         tr, va = split_by_seed(train, 0.2, seed)
+        clip, candidates = choose_clip(train, tr, va, out / "runs" / f"video_{lob}_clips",
+                                       scale.video_sweep_epochs, seed, progress)
+        run = out / "runs" / _run_name(lob, clip)
         if not (run / "best.pt").is_file():
-            train_video_baseline(train, tr, va, run, epochs=scale.video_epochs, seed=seed,
-                                 progress=progress, num_threads=2)
+            train_video_baseline(train, tr, va, run, cfg=_config(train, clip),
+                                 epochs=scale.video_epochs, seed=seed, progress=progress,
+                                 num_threads=2)
         model = load_video_baseline(run / "best.pt")
         history = json.loads((run / "history.json").read_text())
         val = video_scores(model, train, va, progress=progress)
@@ -75,6 +142,7 @@ def video_baseline_rows(out: Path, data: dict[str, dict[str, Path]], scale, seed
         p, r, f = precision_recall_f1(s, y, threshold)
         rows[lob] = {"precision": p, "recall": r, "f1": f, "ap": average_precision(s, y),
                      "ar": average_recall(s, y)}
-        details[lob] = {"threshold": threshold, **rows[lob], "curve": learning_curve(history)}
+        details[lob] = {"threshold": threshold, **rows[lob], "curve": learning_curve(history),
+                        "clip": list(clip), "clip_candidates": candidates}
         save_json(run / f"eval_{lob}.json", details[lob])
     return {("R(2+1)D-style", "-"): rows}, details

@@ -8,7 +8,8 @@ Here the network is a small R(2+1)D-style model trained from scratch on the low-
 renderings that :func:`envs.dataset.generate` stores with ``video=True`` (no pre-training exists
 for these synthetic images, and torchvision is not a dependency):
 
-* input uint8 clips (B, N, H, W, 3) -> float, scaled to [0, 1] and normalised per channel;
+* input uint8 clips (B, N, H, W, 3) -> float, scaled to [0, 1] and normalised per channel, then
+  average-pooled by ``downsample`` in H and W (1: none);
 * stem: spatial conv (1,3,3) stride (1,2,2) -> BN -> ReLU -> temporal conv (3,1,1) -> BN -> ReLU;
 * ``blocks`` (2+1)D residual blocks: spatial conv (1,3,3) -> BN -> ReLU -> temporal conv (3,1,1)
   -> BN, plus the shortcut (a strided 1×1×1 conv + BN where the shape changes), then ReLU. Block 0
@@ -64,6 +65,9 @@ class VideoBaselineConfig:
             the resolution).
         history: N, frames per clip (the latest frame is index N-1).
         dropout: dropout probability before the classifier.
+        downsample: spatial average-pooling factor of the input (1: the stored resolution,
+            2: half of it in each direction); the clip resolution is chosen on validation
+            (:mod:`policies.experiments.video_rows`).
     """
 
     num_actions: int
@@ -71,12 +75,13 @@ class VideoBaselineConfig:
     blocks: int = 3
     history: int = 10
     dropout: float = 0.2
+    downsample: int = 1
 
     def __post_init__(self) -> None:
         if self.num_actions < 2:
             raise ValueError(f"num_actions must be >= 2 (NULL + 1 action), got {self.num_actions}")
-        if self.width < 1 or self.blocks < 1 or self.history < 1:
-            raise ValueError("width, blocks and history must be >= 1")
+        if self.width < 1 or self.blocks < 1 or self.history < 1 or self.downsample < 1:
+            raise ValueError("width, blocks, history and downsample must be >= 1")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
 
@@ -177,7 +182,11 @@ class R2Plus1D(nn.Module):
 
     def features(self, clips: Tensor) -> Tensor:
         """(B, N, H, W, 3) uint8 clips -> (B, C) pooled features."""
-        x = self.blocks(self.stem(self.normalise(clips)))
+        x = self.normalise(clips)
+        if self.config.downsample > 1:
+            d = self.config.downsample
+            x = F.avg_pool3d(x, (1, d, d), ceil_mode=True)
+        x = self.blocks(self.stem(x))
         return x.mean(dim=(2, 3, 4))
 
     def forward(self, clips: Tensor) -> Tensor:

@@ -205,3 +205,38 @@ def test_training_rejects_bad_inputs(ds, tmp_path):
     with pytest.raises(ValueError, match="num_actions"):
         train_video_baseline(ds, TRAIN, VAL, tmp_path, VideoBaselineConfig(num_actions=K1, **TINY),
                              epochs=1, progress=False)
+
+
+def test_downsampling_pools_the_normalised_input():
+    torch.manual_seed(0)
+    half = R2Plus1D(VideoBaselineConfig(num_actions=K1, **TINY, downsample=2))
+    full = R2Plus1D(VideoBaselineConfig(num_actions=K1, **TINY))
+    full.load_state_dict(half.state_dict())
+    half.eval(), full.eval()
+    x = clips(2)
+    # Normalising is affine per channel, so pooling after it equals pooling the pixels first.
+    pooled = F.avg_pool3d(x.permute(0, 4, 1, 2, 3).float(), (1, 2, 2)).permute(0, 2, 3, 4, 1)
+    with torch.no_grad():
+        torch.testing.assert_close(half(x), full(pooled), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="downsample"):
+        VideoBaselineConfig(num_actions=K1, downsample=0)
+
+
+def test_the_clip_is_chosen_on_validation_f1_and_reused(ds, tmp_path):
+    from policies.experiments.video_rows import CLIP_CANDIDATES, choose_clip, format_clip_choice
+
+    assert choose_clip(ds, TRAIN, VAL, tmp_path / "none", 0, 0, False) == (CLIP_CANDIDATES[0], [])
+    clip, records = choose_clip(ds, TRAIN, VAL, tmp_path / "clips", 1, 0, False)
+    assert [(r["frames"], r["downsample"]) for r in records] == list(CLIP_CANDIDATES)
+    f1 = [r["val_f1"] if r["val_f1"] == r["val_f1"] else -1.0 for r in records]
+    best = max(range(len(records)), key=lambda i: (f1[i], records[i]["val_ap"]))
+    assert clip == CLIP_CANDIDATES[best]
+    for h, d in CLIP_CANDIDATES:
+        cfg = json.loads((tmp_path / "clips" / f"h{h}_d{d}" / "video_baseline_config.json")
+                         .read_text())["model"]
+        assert (cfg["history"], cfg["downsample"]) == (h, d)
+    stamp = os.path.getmtime(tmp_path / "clips" / "h5_d1" / "best.pt")
+    assert choose_clip(ds, TRAIN, VAL, tmp_path / "clips", 1, 0, False) == (clip, records)
+    assert os.path.getmtime(tmp_path / "clips" / "h5_d1" / "best.pt") == stamp  # not retrained
+    table = format_clip_choice({"a_lobby": {"clip": list(clip), "clip_candidates": records}})
+    assert table.count("| a_lobby |") == len(CLIP_CANDIDATES) and table.count("| yes |") == 1
