@@ -125,9 +125,10 @@ SCALES = {
                    workers=1),
     # The demo's scale: minutes, to show the pipeline end to end (numbers are noisy).
     "tiny": Scale(train_episodes=10, test_episodes=4, epochs=3, video_epochs=2, feature_dim=128),
-    # About an hour and a half on 2 CPU cores (docs/table1_small.md: each row's wall time); the
+    # About 1 h 45 min on 2 CPU cores (docs/table1_small.md: each row's wall time); the
     # episodes per lobby from the learning curve (docs/learning_curve.md). The video baseline
-    # trains as many epochs as TFVT (issue #20: its learning curve is in the table).
+    # trains as many epochs as TFVT, its clip chosen on validation (issue #20: its learning
+    # curve and the choice are in the table).
     "small": Scale(train_episodes=320, test_episodes=30, epochs=20, video_epochs=20,
                    video_sweep_epochs=5),
     # Closer to the paper's ~3900 positives; for a GPU machine.
