@@ -75,6 +75,15 @@ def check_autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
     return known
 
 
+def checked_actions(space: Any, actions: Any) -> np.ndarray:
+    """``actions`` as an array of the batch action space's shape (B, 1 + M), or a ValueError."""
+    actions = np.asarray(actions)
+    if actions.shape != space.shape:
+        raise ValueError(f"actions: expected shape {space.shape} (one action row per lobby), "
+                         f"got {actions.shape}")
+    return actions
+
+
 def merge_infos(env: VectorEnv, infos: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Per-lobby infos as one vector info (Gymnasium's ``key`` / ``_key`` arrays)."""
     merged: dict[str, Any] = {}
@@ -83,7 +92,45 @@ def merge_infos(env: VectorEnv, infos: Sequence[dict[str, Any]]) -> dict[str, An
     return merged
 
 
-class LobbyVectorEnv(VectorEnv):
+class PerLobbyVectorEnv(VectorEnv):
+    """Gymnasium's ``reset`` / ``step`` over a subclass's ``reset_per_lobby`` / ``step_per_lobby``.
+
+    The subclass holds ``_obs`` (the batch observation buffers) and ``copy``; the infos of
+    its per-lobby methods (a list of dicts, what SB3 wants) are merged into Gymnasium's
+    vector info here.
+    """
+
+    def _out(self) -> dict[str, np.ndarray]:
+        return {k: v.copy() for k, v in self._obs.items()} if self.copy else dict(self._obs)
+
+    def reset(self, *, seed: int | Sequence[int | None] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict]:
+        """Reset every lobby; lobby i gets ``seed + i`` (or ``seed[i]`` for a list).
+
+        Args:
+            seed: an int, a list of B ints or Nones, or None (continue each lobby's stream).
+            options: passed to every lobby's reset (``{"config": scenario}``).
+        """
+        seeds = vector_seeds(seed, self.num_envs)
+        if seed is not None:
+            self._np_random_seed = seeds[0]
+        obs, infos = self.reset_per_lobby(seeds, options)
+        return obs, merge_infos(self, infos)
+
+    def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray,
+                                                 np.ndarray, dict]:
+        """Step every lobby with its row of ``actions`` ((B, 1 + M) integers).
+
+        A lobby whose episode ended at the previous step is reset instead (``NEXT_STEP``).
+
+        Raises:
+            ValueError: ``actions`` not of shape (B, 1 + M), or a row that is no valid action.
+        """
+        obs, rewards, terminated, truncated, infos = self.step_per_lobby(actions)
+        return obs, rewards, terminated, truncated, merge_infos(self, infos)
+
+
+class LobbyVectorEnv(PerLobbyVectorEnv):
     """B lobbies (``LobbyGreetingEnv`` cores) in one process, stepped in one call.
 
     Args:
@@ -151,23 +198,6 @@ class LobbyVectorEnv(VectorEnv):
         own = self.envs[0].episode_steps
         return own if self.max_episode_steps is None else min(own, self.max_episode_steps)
 
-    def _out(self) -> dict[str, np.ndarray]:
-        return {k: v.copy() for k, v in self._obs.items()} if self.copy else dict(self._obs)
-
-    def reset(self, *, seed: int | Sequence[int | None] | None = None,
-              options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict]:
-        """Reset every lobby; lobby i gets ``seed + i`` (or ``seed[i]`` for a list).
-
-        Args:
-            seed: an int, a list of B ints or Nones, or None (continue each lobby's stream).
-            options: passed to every lobby's reset (``{"config": scenario}``).
-        """
-        seeds = vector_seeds(seed, self.num_envs)
-        if seed is not None:
-            self._np_random_seed = seeds[0]
-        obs, infos = self.reset_per_lobby(seeds, options)
-        return obs, merge_infos(self, infos)
-
     def reset_per_lobby(self, seeds: Sequence[int | None], options: dict[str, Any] | None = None
                         ) -> tuple[dict[str, np.ndarray], list[dict[str, Any]]]:
         """:meth:`reset` with one seed per lobby, infos as a list of per-lobby dicts."""
@@ -190,25 +220,10 @@ class LobbyVectorEnv(VectorEnv):
         return env._info(None)
 
 
-    def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray,
-                                                 np.ndarray, dict]:
-        """Step every lobby with its row of ``actions`` ((B, 1 + M) integers).
-
-        A lobby whose episode ended at the previous step is reset instead (``NEXT_STEP``).
-
-        Raises:
-            ValueError: ``actions`` not of shape (B, 1 + M), or a row that is no valid action.
-        """
-        obs, rewards, terminated, truncated, infos = self.step_per_lobby(actions)
-        return obs, rewards, terminated, truncated, merge_infos(self, infos)
-
     def step_per_lobby(self, actions: np.ndarray) -> tuple[
             dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         """:meth:`step` with the infos as a list of per-lobby dicts (what SB3 wants)."""
-        actions = np.asarray(actions)
-        if actions.shape != self.action_space.shape:
-            raise ValueError(f"actions: expected shape {self.action_space.shape} (one action row"
-                             f" per lobby), got {actions.shape}")
+        actions = checked_actions(self.action_space, actions)
         rewards, terminated, truncated, infos = self.step_lobbies(actions)
         return self._out(), rewards, terminated, truncated, infos
 

@@ -23,16 +23,16 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 import numpy as np
-from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from envs.lobby_env import LobbyGreetingEnv
 from envs.vector import (
     LobbyVectorEnv,
+    PerLobbyVectorEnv,
     check_autoreset_mode,
     check_num_envs,
-    merge_infos,
-    vector_seeds,
+    checked_actions,
 )
 
 _ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -99,7 +99,7 @@ def _worker(pipe: Connection, shared: dict[str, Any],
             pipe.send(("error", exc))
 
 
-class ProcessLobbyVectorEnv(VectorEnv):
+class ProcessLobbyVectorEnv(PerLobbyVectorEnv):
     """B lobbies split over ``processes`` worker processes; observations in shared memory.
 
     Args:
@@ -189,18 +189,6 @@ class ProcessLobbyVectorEnv(VectorEnv):
             raise error
         return answers
 
-    def _out(self) -> dict[str, np.ndarray]:
-        return {k: v.copy() for k, v in self._obs.items()} if self.copy else dict(self._obs)
-
-    def reset(self, *, seed: int | Sequence[int | None] | None = None,
-              options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict]:
-        """Reset every lobby; lobby i gets ``seed + i`` (see :meth:`LobbyVectorEnv.reset`)."""
-        seeds = vector_seeds(seed, self.num_envs)
-        if seed is not None:
-            self._np_random_seed = seeds[0]
-        obs, infos = self.reset_per_lobby(seeds, options)
-        return obs, merge_infos(self, infos)
-
     def reset_per_lobby(self, seeds: Sequence[int | None], options: dict[str, Any] | None = None
                         ) -> tuple[dict[str, np.ndarray], list[dict[str, Any]]]:
         """:meth:`reset` with one seed per lobby, infos as a list of per-lobby dicts."""
@@ -209,19 +197,10 @@ class ProcessLobbyVectorEnv(VectorEnv):
         infos = [info for part in self._gather() for info in part]
         return self._out(), infos  # after the gather: the workers have written the frames
 
-    def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray,
-                                                 np.ndarray, dict]:
-        """Step every lobby (see :meth:`LobbyVectorEnv.step`); the workers run in parallel."""
-        obs, rewards, terminated, truncated, infos = self.step_per_lobby(actions)
-        return obs, rewards, terminated, truncated, merge_infos(self, infos)
-
     def step_per_lobby(self, actions: np.ndarray) -> tuple[
             dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         """:meth:`step` with the infos as a list of per-lobby dicts (what SB3 wants)."""
-        actions = np.asarray(actions)
-        if actions.shape != self.action_space.shape:
-            raise ValueError(f"actions: expected shape {self.action_space.shape} (one action row"
-                             f" per lobby), got {actions.shape}")
+        actions = checked_actions(self.action_space, actions)
         for pipe, (start, count) in zip(self._pipes, self._parts):
             pipe.send(("step", actions[start:start + count]))
         parts = self._gather()
