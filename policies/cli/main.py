@@ -653,8 +653,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-every", type=int, default=0, metavar="STEPS",
                    help="score the policy every STEPS env-steps on validation episodes of its "
                         "own seeds and keep the best as OUT/best_val.zip (0: off)")
-    p.add_argument("--val-episodes", type=int, default=8,
-                   help="validation episodes per scoring (stepped together)")
+    p.add_argument("--val-episodes", type=int, default=32,
+                   help="validation episodes per scoring, stepped together (an episode's reward "
+                        "varies by ~1.5: 32 episodes give about ±0.5 at 95%%, 8 about ±1.0)")
 
     p = _command(sub, "evaluate-online", cmd_evaluate_online,
                  "simulated user study of policies")

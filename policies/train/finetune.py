@@ -157,7 +157,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
              action_sampling: str = "category", trainable: str = "heads", gamma: float = 0.98,
              gae_lambda: float = 0.9, overwrite: bool = False, ray: str | None = None,
              envs_per_actor: int = 1, tensorboard: bool = False,
-             vec_env: str = "native", val_every: int = 0, val_episodes: int = 8,
+             vec_env: str = "native", val_every: int = 0, val_episodes: int = 32,
              kl_coef: float = 0.0, kl_target: float | None = None) -> dict[str, Any]:
     """PPO fine-tuning from a BC run; returns the manifest (see the module docstring).
 
