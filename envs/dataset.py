@@ -86,6 +86,11 @@ FEATURE_KINDS: tuple[str, ...] = ("tokens", "privileged")
 per token) or the ground-truth state of whom each token shows (``privileged``,
 :data:`lobby_sim.privileged.PRIVILEGED_DIM` values; the ceiling of issue #20)."""
 
+def stored_feature_dim(cfg, features: str) -> int:
+    """Values per token in ``features.npy``: the sensor's D, or the privileged state's."""
+    return cfg.sensor.feature_dim if features == "tokens" else PRIVILEGED_DIM
+
+
 NEGATIVE_MARGIN = 1.0
 """Negatives are steps at least this far from every expert trigger [s]."""
 
@@ -188,7 +193,7 @@ def record_episode(env, seed: int, policy: str | Callable = "expert", video: boo
             break
         obs, reward, term, trunc, info = env.step(act)
         cols["reward"].append(np.float32(reward))
-    d = env.cfg.sensor.feature_dim if features == "tokens" else PRIVILEGED_DIM
+    d = stored_feature_dim(env.cfg, features)
     out = {
         "frame_offsets": np.asarray(offsets, np.int64),
         "features": np.concatenate(cols["features"]).reshape(-1, d),
@@ -547,8 +552,7 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
         "seeds": seeds,
         "max_tokens": env.cfg.sensor.max_tokens,
         "features": features,
-        "feature_dim": (env.cfg.sensor.feature_dim if features == "tokens"
-                        else PRIVILEGED_DIM),
+        "feature_dim": stored_feature_dim(env.cfg, features),
         "action_library": {"version": env.library.version, "size": len(env.library),
                            "sha256": job["action_library"]["sha256"]},
         "job": job,

@@ -75,6 +75,13 @@ def check_autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
     return known
 
 
+def check_processes(processes: Any) -> int:
+    """``processes`` as an int >= 1, or a one-line ``ValueError``."""
+    if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
+        raise ValueError(f"processes: expected a positive number of processes, got {processes!r}")
+    return processes
+
+
 def checked_actions(space: Any, actions: Any) -> np.ndarray:
     """``actions`` as an array of the batch action space's shape (B, 1 + M), or a ValueError."""
     actions = np.asarray(actions)
@@ -99,6 +106,8 @@ class PerLobbyVectorEnv(VectorEnv):
     its per-lobby methods (a list of dicts, what SB3 wants) are merged into Gymnasium's
     vector info here.
     """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": ["rgb_array"]}
 
     def _out(self) -> dict[str, np.ndarray]:
         return {k: v.copy() for k, v in self._obs.items()} if self.copy else dict(self._obs)
@@ -148,8 +157,6 @@ class LobbyVectorEnv(PerLobbyVectorEnv):
             ``overrides``, ``actions``, ``warmup``, ``self_memory``, ``features_dtype``,
             ``render_mode``), the same for every lobby.
     """
-
-    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": ["rgb_array"]}
 
     def __init__(self, num_envs: int = 8, *, copy: bool = True,
                  max_episode_steps: int | None = None,
@@ -219,7 +226,6 @@ class LobbyVectorEnv(PerLobbyVectorEnv):
         self._steps[i] = 0
         return env._info(None)
 
-
     def step_per_lobby(self, actions: np.ndarray) -> tuple[
             dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         """:meth:`step` with the infos as a list of per-lobby dicts (what SB3 wants)."""
@@ -280,9 +286,7 @@ def make_vector_env(num_envs: int = 8, processes: int = 1, **kwargs: Any) -> Vec
             :class:`envs.vector_processes.ProcessLobbyVectorEnv` of P worker processes.
         kwargs: :class:`LobbyVectorEnv`'s and :class:`LobbyGreetingEnv`'s arguments.
     """
-    if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
-        raise ValueError(f"processes: expected a positive number of processes, got {processes!r}")
-    if processes == 1:
+    if check_processes(processes) == 1:
         return LobbyVectorEnv(num_envs, **kwargs)
     from envs.vector_processes import ProcessLobbyVectorEnv
 

@@ -32,6 +32,7 @@ from envs.vector import (
     PerLobbyVectorEnv,
     check_autoreset_mode,
     check_num_envs,
+    check_processes,
     checked_actions,
 )
 
@@ -111,15 +112,10 @@ class ProcessLobbyVectorEnv(PerLobbyVectorEnv):
         kwargs: :class:`LobbyVectorEnv`'s and :class:`LobbyGreetingEnv`'s arguments.
     """
 
-    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": ["rgb_array"]}
-
     def __init__(self, num_envs: int = 8, processes: int = 2, *, copy: bool = True,
                  context: str | None = None, **kwargs: Any):
         self.num_envs = check_num_envs(num_envs)
-        if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
-            raise ValueError(f"processes: expected a positive number of processes, got"
-                             f" {processes!r}")
-        if processes > self.num_envs:
+        if check_processes(processes) > self.num_envs:
             raise ValueError(f"processes: expected at most num_envs = {self.num_envs} worker"
                              f" processes, got {processes}")
         self.autoreset_mode = check_autoreset_mode(kwargs.get("autoreset_mode",

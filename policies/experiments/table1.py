@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from envs.dataset import EpisodeDataset, generate
+from envs.dataset import FEATURE_KINDS, EpisodeDataset, generate
 from lobby_sim.atomic_write import save_json, save_text
 from policies.common.provenance import provenance
 from policies.eval.offline import evaluate_run
@@ -204,7 +204,7 @@ def feature_kinds(methods: list[str] | None = None, video: bool = True) -> list[
              for m in (METHODS if methods is None else methods)}
     if video:
         kinds.add("tokens")  # the video is stored with the token datasets
-    return [k for k in ("tokens", "privileged") if k in kinds]
+    return [k for k in FEATURE_KINDS if k in kinds]
 
 
 def stage_count(methods: list[str] | None = None, video: bool = True) -> int:
