@@ -6,7 +6,9 @@ unchanged, trained on the simulated responses (the env's reward) in the lobby ve
 worker processes (or SB3's ``SubprocVecEnv``, or Ray actors: :func:`make_vec`),
 optionally kept near the BC policy by a BC term (:class:`policies.train.ppo_callbacks.BCAnchor`).
 The run directory holds SB3 checkpoints (``--resume`` continues from the latest),
-``progress.csv`` (SB3's CSV logger; with ``tensorboard`` also TensorBoard event files in
+``progress.csv`` (SB3's CSV logger, continued by a resumed run: :mod:`policies.train.progress_csv`;
+with ``--kl-target``, ``kl_coef.json``, the adaptive coefficient a resumed run starts from; with
+``tensorboard`` also TensorBoard event files in
 ``tensorboard/``: ``tensorboard --logdir RUN/tensorboard``), ``policy.zip`` (self-contained:
 ``PPO.load`` needs neither the BC run nor ``bc_init.pt``), the fine-tuned model as a plain
 TFVT checkpoint (``tfvt_finetuned.pt``) and a ``manifest.json`` (with the threshold the
@@ -35,6 +37,7 @@ from policies.model.action_groups import action_groups
 from policies.model.tfvt import TFVT
 from policies.train.ppo_callbacks import TqdmCallback
 from policies.train.pretrained import resolve_run
+from policies.train.progress_csv import ContinuedCSV
 from policies.train.run_dir import (
     check_complete,
     check_run_folder,
@@ -135,6 +138,9 @@ def make_vec(scenario: str, n_envs: int, seed: int, overrides: dict[str, Any],
 LAST_MODEL = "tfvt_last.pt"
 """With online validation: the last policy's TFVT (``tfvt_finetuned.pt`` is the best one's)."""
 
+KL_STATE_FILE = "kl_coef.json"
+"""The adaptive KL coefficient's history (``--kl-target``), read back on ``--resume``."""
+
 TENSORBOARD_DIR = "tensorboard"
 """Folder of the run where ``tensorboard=True`` writes the event files."""
 
@@ -212,7 +218,8 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     # The BC run's operating point in this lobby; a run without validation data is an error
     # here, not 0.5 (the policy would act at a threshold nobody chose).
     threshold = operating_threshold(bc_run, scenario, manifest=bc_manifest)
-    kl_anchor = KLAnchor(kl_coef, out / "bc_init.pt", kl_target)  # validates before the claim
+    kl_anchor = KLAnchor(kl_coef, out / "bc_init.pt", kl_target,  # validates before the claim
+                         state=out / KL_STATE_FILE)
     check_run_folder(out, resume=resume, overwrite=overwrite)
     claim_run_folder(out, overwrite=overwrite, command=command)
     init = out / "bc_init.pt"
@@ -242,7 +249,8 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     # that policy.zip and the checkpoints load wherever the run (or bc_init.pt) has gone.
     model.policy_kwargs.update(model.policy.portable_kwargs())
     # SB3's CSV as before; TensorBoard's event files in their own folder (what --logdir takes).
-    formats = [make_output_format("csv", str(out))]
+    # A resumed run continues progress.csv (SB3's writer would start it afresh).
+    formats = [ContinuedCSV(out / "progress.csv", model.num_timesteps if latest else 0)]
     if tensorboard:
         formats.append(make_output_format("tensorboard", str(out / TENSORBOARD_DIR)))
     model.set_logger(Logger(str(out), formats))

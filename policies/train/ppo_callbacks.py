@@ -5,13 +5,16 @@ The rollout mix is what the rollouts' actions were (trigger rate, category share
 
 from __future__ import annotations
 
+import json
 import os
+from pathlib import Path
 
 import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
 from lobby_sim.actions import CATEGORIES, ActionLibrary
+from lobby_sim.atomic_write import save_json
 from policies.model.losses import tfvt_loss
 from policies.train.ppo_policy import TFVTActorCriticPolicy
 
@@ -144,11 +147,17 @@ class KLAnchor(BaseCallback):
     With ``target`` (nats) the coefficient adapts as in PPO's adaptive-KL variant (Schulman et
     al. 2017, eq. 8): measured KL above 1.5 x target doubles it, below target / 1.5 halves it.
     Logs ``train/kl_to_bc`` (the rollout's mean KL before the steps) and ``train/kl_coef``.
-    ``coef=0`` disables it. On ``resume`` an adaptive coefficient restarts from ``coef``.
+    ``coef=0`` disables it.
+
+    With ``state`` (a JSON path) an adaptive coefficient survives a resume: after each
+    adaptation ``[env-steps, coefficient]`` is appended there, and a run resumed from a
+    checkpoint of S env-steps starts from the coefficient in effect while that checkpoint's
+    rollout was collected (the last entry before S; SB3's checkpoints hold no callback state).
     """
 
     def __init__(self, coef: float, reference: str | os.PathLike[str], target: float | None = None,
-                 steps: int = 2, batch_size: int = 64):
+                 steps: int = 2, batch_size: int = 64,
+                 state: str | os.PathLike[str] | None = None):
         super().__init__()
         if coef < 0:
             raise ValueError(f"kl_coef: expected >= 0, got {coef}")
@@ -157,12 +166,26 @@ class KLAnchor(BaseCallback):
         self.coef, self.target, self.steps, self.batch_size = float(coef), target, steps, batch_size
         self.reference_path = reference
         self.last_kl: float | None = None
+        self.state_path = None if state is None else Path(state)
+        self.history: list[list[float]] = []  # [env-steps, coefficient after adapting there]
 
     def _on_training_start(self) -> None:
         from policies.model.tfvt import TFVT
 
         self.reference = TFVT.from_checkpoint(self.reference_path).eval()
         self.reference.requires_grad_(False)
+        if self.target is not None and self.state_path is not None \
+                and self.state_path.is_file():
+            try:
+                saved = json.loads(self.state_path.read_text())
+                history = [[int(t), float(c)] for t, c in saved["history"]]
+            except (ValueError, KeyError, TypeError) as e:
+                raise ValueError(f"{self.state_path}: expected {{\"history\": [[env-steps, "
+                                 f"kl coefficient], ...]}} ({e})") from None
+            # Entries at or after the checkpoint belong to rollouts this run collects again.
+            self.history = [h for h in history if h[0] < self.num_timesteps]
+            if self.history:
+                self.coef = self.history[-1][1]
 
     def _on_step(self) -> bool:
         return True
@@ -189,6 +212,9 @@ class KLAnchor(BaseCallback):
         self.logger.record("train/kl_coef", self.coef)
         if self.target is not None:
             self.coef = adapted_kl_coef(self.coef, self.last_kl, self.target)
+            self.history.append([int(self.num_timesteps), self.coef])
+            if self.state_path is not None:
+                save_json(self.state_path, {"history": self.history})
 
 
 class RolloutMix(BaseCallback):

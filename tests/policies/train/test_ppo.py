@@ -476,3 +476,50 @@ def test_finetune_with_a_kl_penalty_logs_it_and_records_the_coefficient(tiny_bc_
     # KL 0 < target / 1.5 halves the coefficient; then KL > 1.5 x target doubles it.
     assert coefs == [pytest.approx(0.5), pytest.approx(0.25)]
     assert m["ppo"]["kl_coef"] == 0.5 and m["ppo"]["kl_coef_final"] == pytest.approx(0.5)
+
+
+def test_a_resumed_finetune_continues_its_progress_log_and_kl_coefficient(tiny_bc_run, tmp_path):
+    import csv
+    import json
+
+    from policies.train.finetune import finetune
+
+    out = tmp_path / "ft_resume"
+    kwargs = dict(overrides=SMALL, n_steps=32, batch_size=32, checkpoint_every=32,
+                  progress=False, bc_coef=0.0, kl_coef=0.5, kl_target=1e-9)
+    finetune(tiny_bc_run, "a_lobby", 64, 1, out, **kwargs)
+    # Rollout 1: KL 0 halves 0.5; rollout 2: KL > 1.5 x target doubles it back.
+    assert json.loads((out / "kl_coef.json").read_text())["history"] == [[32, 0.25], [64, 0.5]]
+    m = finetune(tiny_bc_run, "a_lobby", 128, 1, out, resume=True, **kwargs)
+    with open(out / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    # The rows before the resume are kept, in order, with the new ones after them.
+    assert [int(r["time/total_timesteps"]) for r in rows] == [32, 64, 96, 128]
+    coefs = [float(r["train/kl_coef"]) for r in rows]
+    # Resumed from the 64-step checkpoint (saved before rollout 2's update and adaptation):
+    # rollout 3 runs at the coefficient rollout 2 ran at, not at --kl-coef's 0.5.
+    assert coefs[:2] == [pytest.approx(0.5), pytest.approx(0.25)]
+    assert coefs[2] == pytest.approx(0.25)
+    assert m["steps"] == 128
+
+
+def test_continued_csv_keeps_rows_up_to_the_checkpoint_and_refuses_a_foreign_file(tmp_path):
+    from policies.train.progress_csv import ContinuedCSV, rows_until
+
+    text = 'a,time/total_timesteps,b\n1,32,"x,y"\n2,64,\n3,96,z\n'
+    assert rows_until(text, 64) == (["a", "time/total_timesteps", "b"],
+                                    ['1,32,"x,y"', "2,64,"])
+    assert rows_until("", 64) == ([], [])
+    with pytest.raises(ValueError, match="progress.csv: expected a 'time/total_timesteps'"):
+        rows_until("a,b\n1,2\n", 64)
+    path = tmp_path / "progress.csv"
+    path.write_text(text)
+    log = ContinuedCSV(path, 64)
+    # A new key widens the kept rows, as SB3's own writer does.
+    log.write({"a": 4, "time/total_timesteps": 128, "b": "w", "c": 0.5}, {}, 128)
+    log.close()
+    lines = path.read_text().splitlines()
+    assert lines[0] == "a,time/total_timesteps,b,c"
+    assert lines[1:] == ['1,32,"x,y",', "2,64,,", '4,128,"w",0.5']
+    ContinuedCSV(path, 0).close()  # a fresh run starts the log afresh
+    assert path.read_text() == ""
