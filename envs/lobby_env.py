@@ -529,6 +529,15 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
                     and snap.waving[row]:
                 v["addressing_robot_time"] = snap.time
 
+    def receptive_visitors(self) -> list[dict[str, Any]]:
+        """The episode's receptive visitors who reached the social zone: the success-rate base.
+
+        Each is its bookkeeping dict (``intention``, ``zone_time`` and ``greeted_time`` [s],
+        ``engaged``, ``annoyed``, ``addressed`` count, ...), as the online metrics read them.
+        """
+        return [v for v in self.visitors.values()
+                if is_receptive(v["intention"]) and v["zone_time"] is not None]
+
     def _note_response(self, r: Response, now: float) -> None:
         v = self.visitors.get(r.ped_id)
         if v is None:

@@ -32,6 +32,20 @@ class ReactivePolicy:
         self.answered: set[int] = set()
         self._welcome = library.ids_for("welcome_service", "none")
 
+    @staticmethod
+    def episode_rng(episode_seed: int) -> np.random.Generator:
+        """The policy's own stream for one seeded episode (stream 4 of that seed)."""
+        return np.random.default_rng([episode_seed, 4])
+
+    @classmethod
+    def for_episode(cls, library: ActionLibrary, episode_seed: int, max_tokens: int
+                    ) -> ReactivePolicy:
+        """The policy of one seeded episode: its choices depend on that seed only.
+
+        The online study and PPO's online validation so score it alike on the same episodes.
+        """
+        return cls(library, cls.episode_rng(episode_seed), max_tokens)
+
     def reset(self) -> None:
         """Forget who was answered (a new episode)."""
         self.answered.clear()

@@ -62,11 +62,11 @@ def make_policy(name: str, env, seed: int, threshold: float | None = None, devic
 
         return random_policy, random_reset
     if name == "reactive":
-        pol = ReactivePolicy(lib, np.random.default_rng([seed, 4]), m)
+        pol = ReactivePolicy.for_episode(lib, seed, m)
 
         def reactive_reset(episode_seed=None):
             if episode_seed is not None:
-                pol.rng = np.random.default_rng([episode_seed, 4])
+                pol.rng = ReactivePolicy.episode_rng(episode_seed)
             pol.reset()
 
         return (lambda e, info: pol.act(e.last_snapshot, e.last_frame.person_ids,

@@ -80,8 +80,7 @@ def run_episode(env, policy, reset_hook, seed: int) -> dict[str, Any]:
             false_greetings += not wanted
         responses += len(info["responses"])
         annoyed += sum(k == "annoyed" for _, k in info["responses"])
-    receptive = [v for v in env.visitors.values()
-                 if is_receptive(v["intention"]) and v["zone_time"] is not None]
+    receptive = env.receptive_visitors()
     latency = [v["greeted_time"] - v["zone_time"] for v in receptive
                if v["greeted_time"] is not None and v["greeted_time"] >= v["zone_time"]]
     return {"seed": seed, "reward": total, "receptive": len(receptive),

@@ -34,7 +34,6 @@ from stable_baselines3.common.callbacks import BaseCallback
 from envs.vector import LobbyVectorEnv
 from lobby_sim.atomic_write import atomic_path, save_figure, save_json
 from lobby_sim.reactive import ReactivePolicy
-from lobby_sim.responses import is_receptive
 
 VALIDATION_SEED = 600_000
 """First seed of the validation episodes (training, test and study ranges lie elsewhere)."""
@@ -76,8 +75,7 @@ def score_episodes(vec: LobbyVectorEnv, act, seed: int) -> dict[str, float]:
             responses += len(per_lobby)
             annoyed += sum(kind == "annoyed" for _, kind in per_lobby)
         started += int(np.count_nonzero(info["executed_action"]["id"]))
-    receptive = [v for env in vec.envs for v in env.visitors.values()
-                 if is_receptive(v["intention"]) and v["zone_time"] is not None]
+    receptive = [v for env in vec.envs for v in env.receptive_visitors()]
     engaged = sum(v["engaged"] for v in receptive)
 
     def ratio(a: int, b: int) -> float:
@@ -91,8 +89,8 @@ def score_episodes(vec: LobbyVectorEnv, act, seed: int) -> dict[str, float]:
 def reference_policies(vec: LobbyVectorEnv, seed: int) -> dict[str, Any]:
     """The reference lines' batched policies on ``vec``: the expert and the reactive policy."""
     first = vec.envs[0]
-    reactive = [ReactivePolicy(first.library, np.random.default_rng([seed + i, 4]),
-                               first.cfg.sensor.max_tokens) for i in range(vec.num_envs)]
+    reactive = [ReactivePolicy.for_episode(first.library, seed + i, first.cfg.sensor.max_tokens)
+                for i in range(vec.num_envs)]
 
     def answer(obs, info):
         return np.stack([pol.act(env.last_snapshot, env.last_frame.person_ids,
