@@ -63,10 +63,13 @@ def run_episode(env, policy, reset_hook, seed: int) -> dict[str, Any]:
     reset_hook(seed)
     total, greetings, false_greetings, responses, annoyed = 0.0, 0, 0, 0, 0
     terms: dict[str, float] = dict.fromkeys(info["rewards"], 0.0)
+    categories: dict[str, int] = {}
+    library = env.library
     trunc = False
     while not trunc:
         action = policy(env, info)
         snap = env.last_snapshot
+        expert_id = int(info["expert_action"][0])  # the expert's label for this same step
         _, r, _, trunc, info = env.step(action)
         total += r
         for k, v in info["rewards"].items():
@@ -74,19 +77,44 @@ def run_episode(env, policy, reset_hook, seed: int) -> dict[str, Any]:
         ex = info["executed_action"]
         if ex["id"]:
             greetings += 1
-            wanted = [t for t in ex["targets"] if snap.index_of(t) >= 0 and (
-                is_receptive(str(snap.intentions[snap.index_of(t)]))
-                or snap.intentions[snap.index_of(t)] == "group")]
+            intentions = [str(snap.intentions[snap.index_of(t)]) for t in ex["targets"]
+                          if snap.index_of(t) >= 0]
+            wanted = [i for i in intentions if is_receptive(i) or i == "group"]
             false_greetings += not wanted
+            receptive_here = sorted({i for i in intentions if is_receptive(i)})
+            if receptive_here:
+                # How the robot greeted a receptive visitor, beside what the expert would have
+                # done at that step (WAIT: the expert would not have started an action).
+                key = CATEGORY_KEY.format(
+                    intention=receptive_here[0],
+                    expert=library.actions[expert_id].category if expert_id else WAIT,
+                    chosen=library.actions[int(ex["id"])].category)
+                categories[key] = categories.get(key, 0) + 1
         responses += len(info["responses"])
         annoyed += sum(k == "annoyed" for _, k in info["responses"])
     receptive = env.receptive_visitors()
+    outcomes = {}
+    for v in receptive:
+        row = outcomes.setdefault(v["intention"], dict.fromkeys(OUTCOMES, 0))
+        row["engaged" if v["engaged"] else "greeted, not engaged"
+            if v["greeted_time"] is not None else "never greeted"] += 1
     latency = [v["greeted_time"] - v["zone_time"] for v in receptive
                if v["greeted_time"] is not None and v["greeted_time"] >= v["zone_time"]]
     return {"seed": seed, "reward": total, "receptive": len(receptive),
             "engaged": sum(v["engaged"] for v in receptive), "greetings": greetings,
             "false_greetings": false_greetings, "responses": responses,
-            "annoyed": annoyed, "latencies": latency, "reward_terms": terms}
+            "annoyed": annoyed, "latencies": latency, "reward_terms": terms,
+            "outcomes": outcomes, "categories": categories}
+
+
+OUTCOMES = ("engaged", "greeted, not engaged", "never greeted")
+"""What became of a receptive visitor who reached the social zone (the success rate's base)."""
+
+WAIT = "wait"
+"""The expert's "category" at a step where it would not have started an action."""
+
+CATEGORY_KEY = "{intention}|{expert}|{chosen}"
+"""Key of :func:`run_episode`'s ``categories`` counts (JSON keys are strings)."""
 
 
 _TASK_CACHE: dict[str, tuple] = {}
@@ -221,6 +249,47 @@ def reward_terms_table(raw: dict[str, list[dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
+def outcomes_table(raw: dict[str, list[dict[str, Any]]]) -> str:
+    """Receptive visitors per intention: engaged, greeted but not engaged, never greeted.
+
+    Tells a policy that greets the wrong way (greeted, not engaged) from one that does not
+    greet (never greeted); the success rate is the first column's share.
+    """
+    intentions = sorted({i for eps in raw.values() for e in eps for i in e["outcomes"]})
+    lines = ["| policy | intention | receptive visitors | "
+             + " | ".join(OUTCOMES) + " |", "|---|---|---:|" + "---:|" * len(OUTCOMES)]
+    for name, eps in raw.items():
+        for i in intentions:
+            counts = [sum(e["outcomes"].get(i, {}).get(o, 0) for e in eps) for o in OUTCOMES]
+            n = sum(counts)
+            cells = [f"{c} ({100 * c / n:.0f}%)" if n else "0" for c in counts]
+            lines.append(f"| {name} | {i} | {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def category_table(raw: dict[str, list[dict[str, Any]]], top: int = 6) -> str:
+    """Per policy and intention, how receptive visitors were greeted against the expert.
+
+    Each greeting that addressed a receptive visitor is counted under the visitor's intention,
+    the action category the expert's label named at that same step (``wait``: the expert would
+    not have acted then) and the category the policy chose; the ``top`` most frequent pairs per
+    (policy, intention) are listed. A learned policy that greets at the expert's moments with
+    another category fails on *how*, not *when*.
+    """
+    lines = ["| policy | intention | expert's category at that step | chosen category | "
+             "greetings |", "|---|---|---|---|---:|"]
+    for name, eps in raw.items():
+        pairs: dict[tuple[str, str, str], int] = {}
+        for e in eps:
+            for key, c in e["categories"].items():
+                k = tuple(key.split("|"))
+                pairs[k] = pairs.get(k, 0) + c
+        for i in sorted({k[0] for k in pairs}):
+            rows = sorted(((c, k) for k, c in pairs.items() if k[0] == i), reverse=True)[:top]
+            lines += [f"| {name} | {i} | {k[1]} | {k[2]} | {c} |" for c, k in rows]
+    return "\n".join(lines)
+
+
 def bar_chart(results: dict[str, dict[str, tuple]], path: str | os.PathLike[str]) -> None:
     """Success, annoyance and false-greeting rates per policy with 95% intervals (PNG)."""
     import matplotlib
@@ -272,7 +341,10 @@ def evaluate_online(policies: list[str], scenario: str, episodes: int, seed: int
         short = Path(name).name if name not in BUILTIN else name
         results[short], named[short] = summarise(eps), eps
     table = (markdown_table(results) + "\n\nEpisode reward by term (mean per episode):\n\n"
-             + reward_terms_table(named))
+             + reward_terms_table(named)
+             + "\n\nReceptive visitors by intention and outcome:\n\n" + outcomes_table(named)
+             + "\n\nGreetings of receptive visitors: the category chosen against the expert's "
+             "label at the same step (most frequent pairs):\n\n" + category_table(named))
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

@@ -105,3 +105,29 @@ def test_the_silent_policy_never_acts_and_pays_only_for_the_visitors_it_missed()
         paid = {k for k, v in e["reward_terms"].items() if v != 0.0}
         assert paid <= {"missed"}
     assert sum(e["reward_terms"]["missed"] for e in eps) < 0  # someone receptive left unserved
+
+
+def test_visitor_outcomes_and_categories_tell_how_from_when():
+    from policies.eval.online import OUTCOMES, category_table, outcomes_table
+
+    over = {"sensor.feature_dim": 16, "episode.seconds": 40.0}
+    raw = {name: run_episodes(name, "a_lobby", 3, 331, overrides=over, progress=False)
+           for name in ("expert", "silent")}
+    for eps in raw.values():
+        for e in eps:  # every receptive visitor has exactly one outcome
+            assert sum(sum(row.values()) for row in e["outcomes"].values()) == e["receptive"]
+            assert sum(row["engaged"] for row in e["outcomes"].values()) == e["engaged"]
+    # The expert acts on its label: read at the step the action was chosen (not the next, where
+    # the robot is busy and the label NULL), the two categories agree.
+    expert_pairs = [k.split("|") for e in raw["expert"] for k in e["categories"]]
+    assert expert_pairs and all(exp == chosen for _, exp, chosen in expert_pairs)
+    assert all(not e["categories"] for e in raw["silent"])
+    assert all(row["never greeted"] == sum(row.values())
+               for e in raw["silent"] for row in e["outcomes"].values())
+    table = outcomes_table(raw).splitlines()
+    assert table[0].endswith(" | ".join(OUTCOMES) + " |")
+    assert any(line.startswith("| silent |") and line.endswith("| 0 (0%) | 0 (0%) | "
+                                                               + line.split("|")[3].strip()
+                                                               + " (100%) |")
+               for line in table)
+    assert "| expert |" in category_table(raw)
