@@ -615,7 +615,9 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_arg(p)
     p.add_argument("--steps", type=int, required=True,
                    help="environment steps (rounded up to whole rollouts of --n-steps x --envs)")
-    p.add_argument("--envs", type=int, default=2, help="SubprocVecEnv workers")
+    p.add_argument("--envs", type=int, default=2,
+                   help="lobbies stepped together (the native vector env spreads them over one "
+                        "worker process per core; --vec-env subproc: one process each)")
     p.add_argument("--out", required=True, help="run directory (new or empty, unless "
                                                 "--resume or --overwrite)")
     p.add_argument("--seed", type=int, default=0, help="seed of PPO and the environments")
