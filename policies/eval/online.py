@@ -33,7 +33,7 @@ import envs  # noqa: F401
 from lobby_sim.atomic_write import save_figure, save_json, save_text
 from lobby_sim.responses import is_receptive
 from policies.common.provenance import provenance
-from policies.common.stats import bootstrap_mean_ci, mean_ci, ratio_ci
+from policies.common.stats import bootstrap_mean_ci, mean_ci, paired_sign_test, ratio_ci
 from policies.eval.agents import BUILTIN, load_run_model, make_policy
 from policies.train.pretrained import resolve_run
 
@@ -290,6 +290,34 @@ def category_table(raw: dict[str, list[dict[str, Any]]], top: int = 6) -> str:
     return "\n".join(lines)
 
 
+def paired_table(raw: dict[str, list[dict[str, Any]]]) -> str:
+    """Each policy against the first on the same seeded episodes: mean differences, paired p.
+
+    Per episode: reward, engaged visitors and annoyed responses, the policy's minus the first
+    policy's on the same seed; p is the two-sided paired sign-flip test
+    (:func:`policies.common.stats.paired_sign_test`) that the mean difference is 0.
+
+    Raises:
+        ValueError: the policies were not run on the same seeds.
+    """
+    names = list(raw)
+    base = raw[names[0]]
+    lines = [f"| policy − {names[0]} | episodes | reward | engaged visitors per episode | "
+             "annoyed responses per episode |", "|---|---:|---|---|---|"]
+    for name in names[1:]:
+        eps = raw[name]
+        if [e["seed"] for e in eps] != [e["seed"] for e in base]:
+            raise ValueError(f"paired comparison: {name!r} and {names[0]!r} ran on different "
+                             f"episode seeds")
+        cells = []
+        for key in ("reward", "engaged", "annoyed"):
+            a = np.array([e[key] for e in eps], float)
+            b = np.array([e[key] for e in base], float)
+            cells.append(f"{(a - b).mean():+.2f} (p = {paired_sign_test(a, b):.3f})")
+        lines.append(f"| {name} | {len(eps)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def bar_chart(results: dict[str, dict[str, tuple]], path: str | os.PathLike[str]) -> None:
     """Success, annoyance and false-greeting rates per policy with 95% intervals (PNG)."""
     import matplotlib
@@ -342,6 +370,8 @@ def evaluate_online(policies: list[str], scenario: str, episodes: int, seed: int
         results[short], named[short] = summarise(eps), eps
     table = (markdown_table(results) + "\n\nEpisode reward by term (mean per episode):\n\n"
              + reward_terms_table(named)
+             + ("\n\nPaired on the same episodes, against the first policy:\n\n"
+                + paired_table(named) if len(named) > 1 else "")
              + "\n\nReceptive visitors by intention and outcome:\n\n" + outcomes_table(named)
              + "\n\nGreetings of receptive visitors: the category chosen against the expert's "
              "label at the same step (most frequent pairs):\n\n" + category_table(named))

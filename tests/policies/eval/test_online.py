@@ -131,3 +131,26 @@ def test_visitor_outcomes_and_categories_tell_how_from_when():
                                                                + " (100%) |")
                for line in table)
     assert "| expert |" in category_table(raw)
+
+
+def test_paired_table_compares_each_policy_with_the_first_on_the_same_seeds():
+    from policies.eval.online import paired_table
+
+    def eps(rewards, engaged, seeds=(1, 2, 3, 4, 5, 6)):
+        return [{"seed": s, "reward": r, "engaged": g, "annoyed": 0}
+                for s, r, g in zip(seeds, rewards, engaged)]
+
+    base = eps([1.0, 2.0, 0.5, 1.5, 1.0, 2.0], [2, 3, 1, 2, 2, 3])
+    better = eps([2.0, 3.0, 1.5, 2.5, 2.0, 3.0], [3, 4, 2, 3, 3, 4])  # +1 on every episode
+    same = eps([1.0, 2.0, 0.5, 1.5, 1.0, 2.0], [2, 3, 1, 2, 2, 3])
+    lines = paired_table({"bc": base, "ppo": better, "copy": same}).splitlines()
+    assert lines[0].startswith("| policy − bc |")
+    ppo = lines[2].split("|")
+    assert ppo[1].strip() == "ppo" and ppo[2].strip() == "6"
+    # Six same-signed differences: the two-sided sign-flip p is 2 / 2^6 (estimated by flips).
+    for cell in (ppo[3], ppo[4]):
+        diff, p = cell.strip().rstrip(")").split(" (p = ")
+        assert diff == "+1.00" and float(p) == pytest.approx(2 / 64, abs=0.005)
+    assert lines[3].split("|")[3].strip() == "+0.00 (p = 1.000)"
+    with pytest.raises(ValueError, match="'ppo' and 'bc' ran on different episode seeds"):
+        paired_table({"bc": base, "ppo": eps([1.0] * 6, [1] * 6, seeds=(7, 8, 9, 10, 11, 12))})
