@@ -270,7 +270,8 @@ def outcomes_table(raw: dict[str, list[dict[str, Any]]]) -> str:
 def category_table(raw: dict[str, list[dict[str, Any]]], top: int = 6) -> str:
     """Per policy and intention, how receptive visitors were greeted against the expert.
 
-    Each greeting that addressed a receptive visitor is counted under the visitor's intention,
+    Each greeting that addressed a receptive visitor is counted under the visitor's intention
+    (of several addressed at once, the first in alphabetical order),
     the action category the expert's label named at that same step (``wait``: the expert would
     not have acted then) and the category the policy chose; the ``top`` most frequent pairs per
     (policy, intention) are listed. A learned policy that greets at the expert's moments with
