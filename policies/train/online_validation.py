@@ -19,6 +19,10 @@ Before the first evaluation the scripted expert and the reactive (wake-word) pol
 on the same validation episodes once: they are the curve's reference lines, with the BC start
 (the first evaluation). ``validation.png`` draws reward, success and annoyance against env-steps
 with those three lines, and TensorBoard gets them as ``val_ref/<policy>_<score>``.
+
+``finetune --resume`` keeps ``validation.json``. Evaluations made after the checkpoint it resumes
+from are marked ``"abandoned": true``: they stay candidates for the best, because each scored a
+real policy, but they leave the curve and the schedule.
 """
 
 from __future__ import annotations
@@ -99,14 +103,26 @@ def reference_policies(vec: LobbyVectorEnv, seed: int) -> dict[str, Any]:
     return {"expert": lambda obs, info: info["expert_action"], "reactive": answer}
 
 
+def lineage_of(evaluations: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The evaluations of the policies the run's final model descends from.
+
+    That is, all but those a resume abandoned (see :meth:`OnlineValidation._on_training_start`).
+    """
+    return [e for e in evaluations if not e.get("abandoned")]
+
+
 def plot_curve(evaluations: list[dict[str, float]], references: dict[str, dict[str, float]],
                path: Path) -> None:
-    """Reward, success and annoyance against env-steps, with BC start, reactive and expert."""
+    """Reward, success and annoyance against env-steps, with BC start, reactive and expert.
+
+    Evaluations a resume abandoned are not drawn.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    evaluations = lineage_of(evaluations)
     steps = [e["steps"] for e in evaluations]
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))
     lines = {"BC start": evaluations[0], **references}
@@ -155,8 +171,16 @@ class OnlineValidation(BaseCallback):
             saved = json.loads(path.read_text())
             self.history, self.references = saved["evaluations"], saved["references"]
             self.best = max((h["reward"] for h in self.history), default=-math.inf)
-        self._next = self.num_timesteps if not self.history else (
-            self.history[-1]["steps"] + self.every)
+            # Resumed from a checkpoint of S env-steps, the run collects again what came after
+            # S (progress.csv drops those rows): evaluations after S are kept, marked
+            # abandoned, and stay candidates for the best (each scored a real policy, and
+            # best_val.zip may hold one of them), but they leave the curve and the schedule.
+            for h in self.history:
+                if h["steps"] > self.num_timesteps:
+                    h["abandoned"] = True
+        lineage = lineage_of(self.history)
+        self._next = self.num_timesteps if not lineage else (
+            lineage[-1]["steps"] + self.every)
 
     def _on_rollout_start(self) -> None:
         if self.num_timesteps >= self._next:
@@ -166,7 +190,8 @@ class OnlineValidation(BaseCallback):
         return True
 
     def _on_training_end(self) -> None:
-        if not self.history or self.history[-1]["steps"] != self.num_timesteps:
+        lineage = lineage_of(self.history)
+        if not lineage or lineage[-1]["steps"] != self.num_timesteps:
             self.evaluate()
         if self._vec is not None:
             self._vec.close()

@@ -523,3 +523,30 @@ def test_continued_csv_keeps_rows_up_to_the_checkpoint_and_refuses_a_foreign_fil
     assert lines[1:] == ['1,32,"x,y",', "2,64,,", '4,128,"w",0.5']
     ContinuedCSV(path, 0).close()  # a fresh run starts the log afresh
     assert path.read_text() == ""
+
+
+def test_online_validation_resumed_from_an_earlier_checkpoint_abandons_the_later_evaluations(
+        tmp_path):
+    import json
+
+    from policies.train.online_validation import HISTORY_FILE, OnlineValidation, lineage_of
+
+    refs = {"expert": {"reward": 2.0, "success": 0.8, "annoyance": 0.0},
+            "reactive": {"reward": 0.1, "success": 0.3, "annoyance": 0.0}}
+    evaluations = [{"steps": s, "reward": r, "success": 0.5, "annoyance": 0.05,
+                    "trigger_rate": 0.01} for s, r in ((0, 1.0), (32, 1.5), (64, 1.2), (96, 2.0))]
+    (tmp_path / HISTORY_FILE).write_text(json.dumps(
+        {"first_seed": 600_000, "episodes": 2, "references": refs, "evaluations": evaluations}))
+    val = OnlineValidation(tmp_path, every=32, episodes=2, env_kwargs={})
+    val.num_timesteps = 64  # what SB3 sets from the checkpoint the run resumes from
+    val._on_training_start()
+    # The 96-step evaluation came after the checkpoint: kept as a candidate, not as lineage.
+    assert [h["steps"] for h in lineage_of(val.history)] == [0, 32, 64]
+    assert val.history[-1] == {**evaluations[-1], "abandoned": True}
+    assert val.best == 2.0  # best_val.zip may be that policy: still the best validated one
+    assert val._next == 96  # the schedule follows the checkpoint, not the abandoned stretch
+    # A run resumed from its last checkpoint abandons nothing.
+    fresh = OnlineValidation(tmp_path / "other", every=32, episodes=2, env_kwargs={})
+    fresh.num_timesteps = 0
+    fresh._on_training_start()
+    assert fresh.history == [] and fresh._next == 0
