@@ -20,9 +20,11 @@ on the same validation episodes once: they are the curve's reference lines, with
 (the first evaluation). ``validation.png`` draws reward, success and annoyance against env-steps
 with those three lines, and TensorBoard gets them as ``val_ref/<policy>_<score>``.
 
-``finetune --resume`` keeps ``validation.json``. Evaluations made after the checkpoint it resumes
-from are marked ``"abandoned": true``: they stay candidates for the best, because each scored a
-real policy, but they leave the curve and the schedule.
+``finetune --resume`` keeps ``validation.json``. Evaluations of policies after the checkpoint it
+resumes from are marked ``"abandoned": true``: they stay candidates for the best, because each
+scored a real policy, but they leave the curve and the schedule. That includes the evaluation at
+the checkpoint's own step count, which scored the policy after that rollout's update (SB3 saves
+the checkpoint before it).
 """
 
 from __future__ import annotations
@@ -171,12 +173,14 @@ class OnlineValidation(BaseCallback):
             saved = json.loads(path.read_text())
             self.history, self.references = saved["evaluations"], saved["references"]
             self.best = max((h["reward"] for h in self.history), default=-math.inf)
-            # Resumed from a checkpoint of S env-steps, the run collects again what came after
-            # S (progress.csv drops those rows): evaluations after S are kept, marked
-            # abandoned, and stay candidates for the best (each scored a real policy, and
-            # best_val.zip may hold one of them), but they leave the curve and the schedule.
+            # Resumed from a checkpoint of S env-steps, the run redoes what came after it. SB3
+            # saves that checkpoint during the rollout ending at S, before its update, and this
+            # callback scored the updated policy at S: so the evaluations at S and after are
+            # not the resumed run's. They are kept, marked abandoned, and stay candidates for the
+            # best (each scored a real policy, and best_val.zip may hold one of them), but they
+            # leave the curve and the schedule (the checkpoint's own policy is scored at S).
             for h in self.history:
-                if h["steps"] > self.num_timesteps:
+                if h["steps"] >= self.num_timesteps > 0:
                     h["abandoned"] = True
         lineage = lineage_of(self.history)
         self._next = self.num_timesteps if not lineage else (

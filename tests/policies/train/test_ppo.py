@@ -540,11 +540,12 @@ def test_online_validation_resumed_from_an_earlier_checkpoint_abandons_the_later
     val = OnlineValidation(tmp_path, every=32, episodes=2, env_kwargs={})
     val.num_timesteps = 64  # what SB3 sets from the checkpoint the run resumes from
     val._on_training_start()
-    # The 96-step evaluation came after the checkpoint: kept as a candidate, not as lineage.
-    assert [h["steps"] for h in lineage_of(val.history)] == [0, 32, 64]
-    assert val.history[-1] == {**evaluations[-1], "abandoned": True}
+    # SB3 saved the 64-step checkpoint before that rollout's update, and the 64-step evaluation
+    # scored the updated policy: it and the 96-step one are candidates, not the lineage.
+    assert [h["steps"] for h in lineage_of(val.history)] == [0, 32]
+    assert val.history[2:] == [{**e, "abandoned": True} for e in evaluations[2:]]
     assert val.best == 2.0  # best_val.zip may be that policy: still the best validated one
-    assert val._next == 96  # the schedule follows the checkpoint, not the abandoned stretch
+    assert val._next == 64  # the checkpoint's own policy is scored first
     # A run resumed from its last checkpoint abandons nothing.
     fresh = OnlineValidation(tmp_path / "other", every=32, episodes=2, env_kwargs={})
     fresh.num_timesteps = 0
