@@ -37,6 +37,15 @@ from policies.common.stats import bootstrap_mean_ci, mean_ci, paired_sign_test, 
 from policies.eval.agents import BUILTIN, load_run_model, make_policy
 from policies.train.pretrained import resolve_run
 
+OUTCOMES = ("engaged", "greeted, not engaged", "never greeted")
+"""What became of a receptive visitor who reached the social zone (the success rate's base)."""
+
+WAIT = "wait"
+"""The expert's "category" at a step where it would not have started an action."""
+
+CATEGORY_KEY = "{intention}|{expert}|{chosen}"
+"""Key of :func:`run_episode`'s ``categories`` counts (JSON keys are strings)."""
+
 
 def _episode_env(policy_name: str, scenario: str, overrides: dict | None):
     """The unwrapped env a policy is studied in (a run's model sets the feature size).
@@ -105,16 +114,6 @@ def run_episode(env, policy, reset_hook, seed: int) -> dict[str, Any]:
             "false_greetings": false_greetings, "responses": responses,
             "annoyed": annoyed, "latencies": latency, "reward_terms": terms,
             "outcomes": outcomes, "categories": categories}
-
-
-OUTCOMES = ("engaged", "greeted, not engaged", "never greeted")
-"""What became of a receptive visitor who reached the social zone (the success rate's base)."""
-
-WAIT = "wait"
-"""The expert's "category" at a step where it would not have started an action."""
-
-CATEGORY_KEY = "{intention}|{expert}|{chosen}"
-"""Key of :func:`run_episode`'s ``categories`` counts (JSON keys are strings)."""
 
 
 _TASK_CACHE: dict[str, tuple] = {}
