@@ -27,6 +27,7 @@ import pickle
 import shutil
 import signal
 import tempfile
+import threading
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -129,6 +130,41 @@ def _child(rank: int, world: int, store: str, payload: bytes, errors: Any) -> No
         raise
 
 
+SPAWN_HINT = ("a script that trains with processes > 1 must start training under "
+              "`if __name__ == \"__main__\":`, because spawn re-imports it in each process")
+
+
+def _join_group(store: str, world: int, children: Sequence[Any], errors: Any) -> None:
+    """Join the group as rank 0, or fail at once when a peer dies before it joins.
+
+    ``init_process_group`` would wait for a dead peer for the whole :data:`TIMEOUT` (30 min):
+    a peer that cannot unpickle its task, runs out of memory, or re-imports an unguarded script
+    under spawn never arrives. So rank 0 joins on a helper thread and watches the peers.
+    """
+    failure: list[BaseException] = []
+
+    def join() -> None:
+        try:
+            dist.init_process_group("gloo", init_method=f"file://{store}", rank=0,
+                                    world_size=world, timeout=TIMEOUT)
+        except BaseException as exc:  # noqa: BLE001 - re-raised on the calling thread
+            failure.append(exc)
+
+    joiner = threading.Thread(target=join, name="bc-join-group", daemon=True)
+    joiner.start()
+    while joiner.is_alive():
+        joiner.join(timeout=0.2)
+        dead = [c for c in children if c.exitcode is not None]
+        if dead and joiner.is_alive():
+            c = dead[0]
+            detail = (errors.get() if not errors.empty()
+                      else f"exit code {c.exitcode}; {SPAWN_HINT}")
+            raise RuntimeError(f"data-parallel training: process {c.name} stopped before "
+                               f"joining the group: {detail}")
+    if failure:
+        raise failure[0]
+
+
 def run_parallel(world: int, fn: Callable[..., Any], args: tuple,
                  main_kwargs: dict[str, Any] | None = None) -> Any:
     """Run ``fn(group, *args)`` on ``world`` processes, this one being rank 0.
@@ -161,8 +197,7 @@ def run_parallel(world: int, fn: Callable[..., Any], args: tuple,
     try:
         for c in children:
             c.start()
-        dist.init_process_group("gloo", init_method=f"file://{store}", rank=0,
-                                world_size=world, timeout=TIMEOUT)
+        _join_group(store, world, children, errors)
         try:
             result = fn(Group(0, world), *args, **main_kwargs)
         except Exception as exc:

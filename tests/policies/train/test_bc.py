@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 
 import numpy as np
 import pytest
@@ -191,6 +192,25 @@ class FailsInWorker(Toy):
 def test_a_failing_worker_process_is_reported(tmp_path):
     with pytest.raises(RuntimeError, match="shard 7 is unreadable"):
         train_bc(make_model(), FailsInWorker(16), None, tmp_path, fast_cfg(processes=2))
+
+
+def _refuse_to_load():
+    raise ValueError("shard 3 cannot be loaded here")
+
+
+class LoadsOnlyHere(Toy):
+    """A dataset the other processes cannot unpickle: they stop before joining the group."""
+
+    def __reduce__(self):
+        return (_refuse_to_load, ())
+
+
+def test_a_process_that_dies_before_joining_fails_the_run_at_once(tmp_path):
+    # Rank 0 used to wait for it in init_process_group for the whole 30-minute timeout.
+    t0 = time.perf_counter()
+    with pytest.raises(RuntimeError, match="stopped before joining.*shard 3 cannot be loaded"):
+        train_bc(make_model(), LoadsOnlyHere(16), None, tmp_path, fast_cfg(processes=2))
+    assert time.perf_counter() - t0 < 120
 
 
 @pytest.mark.parametrize("epochs", [2, 3, 5])
