@@ -769,11 +769,18 @@ class EpisodeDataset:
             out["robot"] = np.asarray(sh["robot"][step], np.float32)
         return out
 
-    def window(self, shard: int, step: int, history: int) -> dict[str, np.ndarray]:
+    def window(self, shard: int, step: int, history: int, packed_features: bool = False
+               ) -> dict[str, np.ndarray]:
         """The N-frame observation ending at ``step`` (oldest first, padding before start).
 
         The env's keys and dtypes; a :attr:`self_memory` dataset adds ``addressed (N, M, 2)``
         and ``robot (N, 2)`` float32 (zeros before the start, as in the env).
+
+        ``packed_features``: ``features`` holds only the V valid tokens, ``(V, D)`` as stored
+        (float16), in the row-major order of ``mask`` (frame, then slot), which is the order
+        the shard stores them in. Training reads windows so: a dense window is 91% padding
+        (~1.8 of 20 slots valid per frame), and building and batching it cost more than a
+        third of a data-parallel training step (:class:`policies.model.tfvt.TFVT` takes both).
         """
         sh = self.shards[shard]
         m, d = self.max_tokens, self.feature_dim
@@ -784,11 +791,13 @@ class EpisodeDataset:
         counts = np.diff(np.asarray(off[first:step + 2]))
         frame_idx = np.repeat(np.arange(first, step + 1) - (step - history + 1), counts)
         slots = np.asarray(sh["slots"][lo:hi], np.intp)
-        out = {"features": np.zeros((history, m, d), np.float32),
+        out = {"features": (np.array(sh["features"][lo:hi]) if packed_features
+                            else np.zeros((history, m, d), np.float32)),
                "boxes": np.zeros((history, m, 4), np.float32),
                "classes": np.zeros((history, m), np.int64),
                "mask": np.zeros((history, m), np.int8)}
-        out["features"][frame_idx, slots] = sh["features"][lo:hi]
+        if not packed_features:
+            out["features"][frame_idx, slots] = sh["features"][lo:hi]
         out["boxes"][frame_idx, slots] = sh["boxes"][lo:hi]
         out["classes"][frame_idx, slots] = sh["classes"][lo:hi]
         out["mask"][frame_idx, slots] = 1
@@ -891,13 +900,17 @@ class WindowSamples:
         seed: seed of the negative draws.
         negatives_per_positive: negatives drawn per positive in balanced mode (1 = the paper's
             1:1; more shows the model more of the rare hard negatives per epoch).
+        packed_features: each sample's ``features`` is ``(V, D)``, its valid tokens only
+            (:meth:`EpisodeDataset.window`); ``policies.train.bc.collate`` concatenates them.
     """
 
     def __init__(self, ds: EpisodeDataset, shards: Sequence[int] | None, history: int,
-                 balanced: bool, seed: int = 0, negatives_per_positive: float = 1.0):
+                 balanced: bool, seed: int = 0, negatives_per_positive: float = 1.0,
+                 packed_features: bool = False):
         if negatives_per_positive <= 0:
             raise ValueError(f"negatives_per_positive must be > 0, got {negatives_per_positive}")
         self.ds = ds
+        self.packed_features = packed_features
         self.history = history
         self.balanced = balanced
         self.seed = seed
@@ -922,7 +935,7 @@ class WindowSamples:
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         shard, step = (int(x) for x in self.items[i])
-        out = self.ds.window(shard, step, self.history)
+        out = self.ds.window(shard, step, self.history, packed_features=self.packed_features)
         out.update(self.ds.labels(shard, step))
         out["time"] = np.float32(self.ds.shards[shard]["time"][step])
         out["shard"] = np.int64(shard)

@@ -410,6 +410,29 @@ class _PostLNBlock(nn.Module):
         return take_rows(a.transpose(1, 2).reshape(bsz * n_q, d), out_pos)
 
 
+def _take_packed(packed: Tensor, mask: Tensor, src: Tensor, feature_dim: int) -> Tensor:
+    """The active tokens' rows of packed features (valid tokens only, mask's row-major order).
+
+    Args:
+        packed: (V, D) features of the V valid tokens.
+        mask: (B, N, M) bool validity.
+        src: (n,) flat B·N·M index of each active token.
+        feature_dim: D, for the error message.
+
+    Returns:
+        (n, D); rows of active padding tokens hold a valid token's features (callers zero them).
+    """
+    flat = mask.reshape(-1)
+    n_valid = int(flat.sum())
+    if packed.ndim != 2 or packed.shape != (n_valid, feature_dim):
+        raise ValueError(f"features: packed features must be (valid tokens, D) = "
+                         f"({n_valid}, {feature_dim}), got {tuple(packed.shape)}")
+    if n_valid == 0:
+        return packed.new_zeros(src.numel(), feature_dim)
+    row = (flat.cumsum(0) - 1).clamp_(min=0)  # each valid token's row in ``packed``
+    return packed.index_select(0, row.index_select(0, src))
+
+
 class TFVT(nn.Module):
     """The TFVT-HRI decision model.
 
@@ -552,6 +575,9 @@ class TFVT(nn.Module):
                 [0, 1], ``classes (B, N, M)`` int, ``mask (B, N, M)`` bool/int (1 = valid); with
                 ``use_self_memory`` also ``addressed (B, N, M, 2)`` and ``robot (B, N, 2)``.
                 Frame N-1 is the latest. Contents of padding slots are ignored (may be anything).
+                ``features`` may be packed instead, ``(V, D)``: the V valid tokens' features in
+                the row-major order of ``mask`` (what training batches hold,
+                :func:`policies.train.bc.collate`); the outputs are the same.
             trim: which padding tokens to leave out of the transformer; the outputs are the same
                 (up to float rounding), only the work differs. ``"slots"``: token slots (and whole
                 frames) that are padding in every sample of the batch. ``"pack"``: every padding
@@ -587,7 +613,10 @@ class TFVT(nn.Module):
         zero = torch.zeros((), device=dev)
         parts = []
         if c.use_visual:
-            v = torch.where(valid, take(obs["features"]).to(torch.float32), zero)
+            feats = obs["features"]
+            v = (take(feats) if feats.ndim == 4 else
+                 _take_packed(feats.to(dev), mask, lay.src, c.feature_dim))
+            v = torch.where(valid, v.to(torch.float32), zero)
             if c.visual_scale != 1.0:
                 v = v * c.visual_scale
             if c.visual_dropout and self.training:

@@ -145,12 +145,16 @@ def collate(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     Args:
         samples: dicts with ``features (N, M, D)`` (float16 or float32), ``boxes (N, M, 4)``,
             ``classes (N, M)``, ``mask (N, M)``, ``trigger ()``, ``action ()``, ``targets (M,)``,
-            as numpy arrays, tensors or scalars; extra keys are allowed.
+            as numpy arrays, tensors or scalars; extra keys are allowed. ``features`` may
+            instead be packed, ``(V_i, D)``: sample i's valid tokens in the row-major order of
+            its mask (:meth:`envs.dataset.EpisodeDataset.window`).
 
     Returns:
         dict of batched tensors (features float32, mask bool, classes / action int64, trigger /
         targets float32, and the self-memory keys ``addressed`` / ``robot`` float32 when
-        present); extra numeric keys are stacked as they are, others kept as lists.
+        present); extra numeric keys are stacked as they are, others kept as lists. Packed
+        features are concatenated, ``(V, D)`` with V = the batch's valid tokens, in the
+        row-major order of the batched mask (the layout :meth:`TFVT.encode` reads).
     """
     if not samples:
         raise ValueError("empty batch")
@@ -158,6 +162,16 @@ def collate(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     for key in samples[0]:
         vals = [s[key] for s in samples]
         arrays = [v.numpy() if isinstance(v, Tensor) else v for v in vals]
+        if key == "features" and np.ndim(arrays[0]) == 2:
+            if any(np.ndim(a) != 2 for a in arrays):
+                raise ValueError("collate: features are packed (V, D) in some samples and "
+                                 "dense (N, M, D) in others")
+            for i, (a, s) in enumerate(zip(arrays, samples)):
+                if "mask" in s and len(a) != int(np.count_nonzero(np.asarray(s["mask"]))):
+                    raise ValueError(f"collate: sample {i}: packed features hold {len(a)} "
+                                     f"tokens, its mask {int(np.count_nonzero(s['mask']))}")
+            out[key] = torch.from_numpy(np.concatenate(arrays, axis=0, dtype=np.float32))
+            continue
         try:
             first = np.asarray(arrays[0])
         except Exception:  # noqa: BLE001 - anything non-numeric is kept as a list

@@ -181,10 +181,13 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
             tr, va = nested_split(ds, int(max_episodes), val_fraction)
         splits.append({"data": data_record(ds, out), "train_seeds": [ds.seeds[i] for i in tr],
                        "val_seeds": [ds.seeds[i] for i in va]})
+        # Packed features: a window's valid tokens only (a dense one is ~91% padding).
         train_sets.append(WindowSamples(ds, tr, history, balanced=True, seed=seed,
-                                        negatives_per_positive=negatives_per_positive))
+                                        negatives_per_positive=negatives_per_positive,
+                                        packed_features=True))
         val_sets.append(WindowSamples(ds, va, history, balanced=True, seed=seed + 1,
-                                      negatives_per_positive=VAL_NEGATIVES_PER_POSITIVE))
+                                      negatives_per_positive=VAL_NEGATIVES_PER_POSITIVE,
+                                      packed_features=True))
     train_ds = EpochConcat(train_sets)
     val_ds = ConcatDataset(val_sets)
     if len(train_ds) == 0:

@@ -149,6 +149,16 @@ def test_sampling_positives_negatives_and_split(dataset):
     assert sample["trigger"] == 1.0 and sample["features"].shape == (10, ds.max_tokens, 24)
     test = WindowSamples(ds, None, 10, balanced=False)
     assert len(test) == len(idx.positives) + len(idx.negatives)
+    # Packed features: the valid tokens' rows of the dense window, in the mask's row-major
+    # order, as stored (float16); everything else as in the dense window.
+    packed = WindowSamples(ds, None, 10, balanced=False, packed_features=True)
+    for i in (0, len(test) // 2, len(test) - 1):
+        dense, pk = test[i], packed[i]
+        assert pk["features"].dtype == np.float16
+        np.testing.assert_array_equal(pk["features"].astype(np.float32),
+                                      dense["features"][dense["mask"].astype(bool)])
+        for key in dense.keys() - {"features"}:
+            np.testing.assert_array_equal(pk[key], dense[key], err_msg=key)
     tr, va = split_by_seed(ds, 0.34)
     assert set(tr).isdisjoint(va) and sorted(tr + va) == [0, 1, 2]
 

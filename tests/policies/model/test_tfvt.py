@@ -178,6 +178,32 @@ def test_trimmed_equals_untrimmed(trim):
         assert_outputs_close(a, b, atol=1e-5)
 
 
+def packed(obs: dict) -> dict:
+    """The same windows with features packed: the valid tokens' rows, mask's row-major order."""
+    return {**obs, "features": obs["features"][obs["mask"].bool()].clone()}
+
+
+@pytest.mark.parametrize("trim", MODES)
+def test_packed_features_give_the_same_outputs(trim):
+    model = make_model()
+    obs = make_obs(5, seed=9)
+    obs["mask"][1] = 0  # a sample with no valid token at all
+    a, b = run(model, obs, trim=trim), run(model, packed(obs), trim=trim)
+    assert_outputs_close(a, b, atol=0.0)
+    assert torch.equal(run(model, obs, trim=trim, return_tokens=True).tokens,
+                       run(model, packed(obs), trim=trim, return_tokens=True).tokens)
+    empty = {**obs, "mask": torch.zeros_like(obs["mask"])}
+    assert_outputs_close(run(model, empty, trim=trim), run(model, packed(empty), trim=trim),
+                         atol=0.0)
+
+
+def test_packed_features_of_the_wrong_count_are_refused():
+    model = make_model()
+    obs = packed(make_obs(2, seed=10))
+    with pytest.raises(ValueError, match=r"packed features must be \(valid tokens, D\)"):
+        run(model, {**obs, "features": obs["features"][1:]})
+
+
 def test_trimming_shrinks_the_sequence():
     mask = torch.zeros(2, N, M, dtype=torch.bool)
     mask[:, 1:, :3] = True  # frame 0 empty, slots 3.. empty everywhere

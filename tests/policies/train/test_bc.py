@@ -80,6 +80,28 @@ def test_collate_converts_dtypes():
     assert tb["features"].dtype == torch.float32 and tb["name"] == ["a"]
 
 
+class PackedToy(Toy):
+    """:class:`Toy` with packed features: each sample's valid tokens only, as training reads."""
+
+    def __getitem__(self, i: int) -> dict:
+        out = super().__getitem__(i)
+        return {**out, "features": out["features"][out["mask"].astype(bool)]}
+
+
+def test_collate_concatenates_packed_features_in_mask_order():
+    dense, packed = Toy(5), PackedToy(5)
+    b = collate([dense[i] for i in range(5)])
+    p = collate([packed[i] for i in range(5)])
+    assert p["features"].dtype == torch.float32
+    assert torch.equal(p["features"], b["features"][b["mask"]])
+    assert all(torch.equal(p[k], b[k]) for k in b if k != "features")
+    with pytest.raises(ValueError, match="packed .* in some samples and dense"):
+        collate([packed[0], dense[1]])
+    short = {**packed[0], "features": packed[0]["features"][1:]}
+    with pytest.raises(ValueError, match="sample 0: packed features hold"):
+        collate([short])
+
+
 def fast_cfg(**kw) -> BCConfig:
     base = dict(epochs=3, batch_size=8, lr=1e-3, seed=0, progress=False, num_threads=1)
     base.update(kw)
@@ -174,6 +196,17 @@ def test_two_processes_train_as_one(tmp_path):
         assert torch.allclose(getattr(a, name), getattr(b, name), atol=1e-3), name
     # Only the calling process writes the run's files.
     assert json.loads((tmp_path / "2" / "history.json").read_text())[-1]["epoch"] == 1
+
+
+def test_training_on_packed_features_equals_dense(tmp_path):
+    runs = []
+    for name, data in (("dense", Toy), ("packed", PackedToy)):
+        res = train_bc(make_model(seed=4), data(24), data(8, seed=1), tmp_path / name,
+                       fast_cfg(epochs=2))
+        runs.append(res["history"])
+    for dense, packed in zip(*runs):
+        for key in ("train_loss", "val_loss", "val_trigger_ap"):
+            assert packed[key] == pytest.approx(dense[key], rel=1e-6, abs=1e-7), key
 
 
 class FailsInWorker(Toy):
