@@ -235,23 +235,28 @@ PRESETS: dict[str, TFVTConfig] = {
 }
 
 
-_DROPOUT_LEVELS = 32768  # resolution of the drop probability: int16 draws in [0, 2**15)
+_DROPOUT_LEVELS = 65536  # resolution of the drop probability: one int16 lane per element
 
 
 def dropout(x: Tensor, p: float, training: bool) -> Tensor:
     """Inverted dropout, as ``F.dropout``, with a cheaper random draw.
 
     ``F.dropout`` draws its mask with ``bernoulli_``, which cost ~15% of a cpu-preset training
-    step on CPU (19 masks per step); an int16 draw compared with a threshold costs about half.
-    The drop probability is rounded to a multiple of 2^-15 (0.1 -> 0.100006) and the scale
-    matches the rounded probability, so the expectation is exact.
+    step on CPU (19 masks per step). Here one 64-bit draw over the full int64 range gives four
+    uniform int16 lanes, four elements' masks (3x cheaper than one int16 draw per element,
+    which was already half of ``bernoulli_``). The drop probability is rounded to a multiple
+    of 2^-16 (0.1 -> 0.100006) and the scale matches the rounded probability, so the
+    expectation is exact.
     """
     if not training or p <= 0.0:
         return x
     threshold = int(round(p * _DROPOUT_LEVELS))
-    keep = torch.empty(x.shape, dtype=torch.int16, device=x.device).random_(0, _DROPOUT_LEVELS)
+    n = x.numel()
+    words = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device)
+    lanes = words.random_(-2**63, None).view(torch.int16)[:n].view(x.shape)
     scale = _DROPOUT_LEVELS / (_DROPOUT_LEVELS - threshold)
-    return x * (keep >= threshold).to(x.dtype).mul_(scale)
+    # A lane is uniform on [-2^15, 2^15): it drops with probability threshold / 2^16.
+    return x * (lanes >= threshold - _DROPOUT_LEVELS // 2).to(x.dtype).mul_(scale)
 
 
 def box_sin_embedding(boxes: Tensor, grid: int = 5) -> Tensor:

@@ -157,16 +157,23 @@ GOAL_BC_SPS = 600.0  # issue #15: 2 idle cores
 
 
 class SyntheticWindows:
-    """A picklable dataset of :func:`sample` windows (data-parallel workers rebuild it)."""
+    """A picklable dataset of :func:`sample` windows (data-parallel workers rebuild it).
 
-    def __init__(self, n: int, mean_tokens: float, seed: int):
-        self.n, self.mean_tokens, self.seed = n, mean_tokens, seed
+    ``packed``: features of the valid tokens only, as ``train_run`` reads its datasets
+    (:meth:`envs.dataset.EpisodeDataset.window`); False: dense (N, M, D) windows.
+    """
+
+    def __init__(self, n: int, mean_tokens: float, seed: int, packed: bool = True):
+        self.n, self.mean_tokens, self.seed, self.packed = n, mean_tokens, seed, packed
 
     def __len__(self) -> int:
         return self.n
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
-        return sample(np.random.default_rng([self.seed, i]), self.mean_tokens)
+        out = sample(np.random.default_rng([self.seed, i]), self.mean_tokens)
+        if self.packed:
+            out["features"] = out["features"][out["mask"] > 0]
+        return out
 
 
 def _busy_core() -> subprocess.Popen:
@@ -184,14 +191,17 @@ def bench_bc_end_to_end(seed: int, samples: int) -> list[dict]:
 
     from policies.train.bc import BCConfig, train_bc
 
-    data = SyntheticWindows(samples, REAL_TOKENS_PER_FRAME, seed)
-    setups = (("1 process x 2 threads", 1, 2), ("1 process x 1 thread", 1, 1),
-              ("2 processes x 1 thread", 2, None))
+    # The last setup reads dense windows, as training did before packed features: the ratio
+    # to the row above it is what packing saves, measured in the same run.
+    setups = (("1 process x 2 threads", 1, 2, True), ("1 process x 1 thread", 1, 1, True),
+              ("2 processes x 1 thread", 2, None, True),
+              ("2 processes x 1 thread, dense windows", 2, None, False))
     rows = []
     for load in ("idle", "1 core busy"):
         busy = _busy_core() if load != "idle" else None
         try:
-            for name, procs, threads in setups:
+            for name, procs, threads, packed in setups:
+                data = SyntheticWindows(samples, REAL_TOKENS_PER_FRAME, seed, packed=packed)
                 torch.manual_seed(0)
                 model = TFVT(PRESETS["cpu"], *action_table())
                 with tempfile.TemporaryDirectory() as tmp:
@@ -199,7 +209,7 @@ def bench_bc_end_to_end(seed: int, samples: int) -> list[dict]:
                         epochs=2, batch_size=64, progress=False, processes=procs,
                         num_threads=threads))
                 sps = res["history"][-1]["train_samples_per_s"]
-                goal = GOAL_BC_SPS if load == "idle" and procs == 2 else None
+                goal = GOAL_BC_SPS if load == "idle" and procs == 2 and packed else None
                 rows.append({"what": f"train_bc end to end, {name}, {load}", "preset": "cpu",
                              "trim": "pack", "median": sps, "best": None, "unit": "samples/s",
                              "goal": goal, "met": None if goal is None else bool(sps >= goal)})

@@ -634,6 +634,13 @@ def test_dropout_keeps_the_expectation_and_the_rate():
     assert abs(float((y == 0).float().mean()) - 0.3) < 0.005
     assert abs(float(y.mean()) - 1.0) < 0.01
     assert torch.equal(dropout(x, 0.3, training=False), x)
+    # Each of the four elements that share a 64-bit draw drops at the rate, independently of
+    # its neighbours; odd sizes and shapes work.
+    kept = dropout(torch.ones(400_001), 0.1, training=True).ne(0)[:400_000].view(-1, 4).float()
+    assert torch.allclose(kept.mean(0), torch.full((4,), 0.9), atol=0.004)
+    both = (kept[:, 0] * kept[:, 1]).mean()
+    assert abs(float(both) - float(kept[:, 0].mean() * kept[:, 1].mean())) < 0.004
+    assert dropout(torch.ones(3, 5, 7), 0.5, training=True).shape == (3, 5, 7)
 
 
 # ---------------------------------------------------------------- self-memory (env v1)
