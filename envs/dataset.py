@@ -933,6 +933,16 @@ class WindowSamples:
     def __len__(self) -> int:
         return len(self.items)
 
+    def token_counts(self) -> np.ndarray:
+        """(len,) valid tokens in each sample's window (this epoch's samples), int64."""
+        counts = np.empty(len(self.items), np.int64)
+        for shard in np.unique(self.items[:, 0]) if len(self.items) else ():
+            rows = np.flatnonzero(self.items[:, 0] == shard)
+            off = np.asarray(self.ds.shards[int(shard)]["frame_offsets"], np.int64)
+            step = self.items[rows, 1].astype(np.int64)
+            counts[rows] = off[step + 1] - off[np.maximum(0, step - self.history + 1)]
+        return counts
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         shard, step = (int(x) for x in self.items[i])
         out = self.ds.window(shard, step, self.history, packed_features=self.packed_features)

@@ -30,7 +30,7 @@ from torch import Tensor
 
 from policies.model.tfvt import TFVTOutput
 
-__all__ = ["loss_counts", "tfvt_loss"]
+__all__ = ["label_counts", "loss_counts", "tfvt_loss"]
 
 
 def loss_counts(output: TFVTOutput, labels: Mapping[str, Tensor]) -> Tensor:
@@ -42,6 +42,20 @@ def loss_counts(output: TFVTOutput, labels: Mapping[str, Tensor]) -> Tensor:
     pairs = (output.target_mask.to(torch.float32) * y[:, None]).sum()
     return torch.stack([torch.tensor(float(y.numel())), y.sum().detach().cpu(),
                         pairs.detach().cpu()])
+
+
+def label_counts(batch: Mapping[str, Tensor]) -> Tensor:
+    """:func:`loss_counts` from the batch alone, before the model has run.
+
+    The person slots of the latest frame are the valid tokens of class 1 there (the model's
+    ``target_mask``). Data-parallel training sums these over its processes while the forward
+    runs, instead of waiting for each other between the forward and the backward.
+    """
+    y = batch["trigger"].to(torch.float32).reshape(-1)
+    mask = batch["mask"][:, -1]
+    persons = (mask if mask.dtype == torch.bool else mask != 0) & (batch["classes"][:, -1] == 1)
+    pairs = (persons.to(torch.float32) * y[:, None]).sum()
+    return torch.stack([torch.tensor(float(y.numel())), y.sum().cpu(), pairs.cpu()])
 
 
 def tfvt_loss(output: TFVTOutput, labels: Mapping[str, Tensor], trigger_weight: float = 5.0,

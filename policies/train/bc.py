@@ -37,7 +37,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from lobby_sim.actions import ActionLibrary
 from lobby_sim.atomic_write import json_safe, save_figure, save_json
 from policies.common.metrics import average_precision
-from policies.model.losses import loss_counts, tfvt_loss
+from policies.model.losses import label_counts, loss_counts, tfvt_loss
 from policies.model.tfvt import TFVT
 from policies.train.data_parallel import Group, run_parallel, usable_cores
 
@@ -377,11 +377,39 @@ def train_bc(model: TFVT, train_dataset: Dataset, val_dataset: Dataset | None,
     return {**result, "processes": world}
 
 
-def _rank_batches(n: int, batch_size: int, gen: torch.Generator, group: Group
-                  ) -> list[list[int]]:
-    """This process's share of each shuffled batch: every ``world``-th sample of it."""
+def _rank_batches(n: int, batch_size: int, gen: torch.Generator, group: Group,
+                  costs: np.ndarray | None = None) -> list[list[int]]:
+    """This process's share of each shuffled batch.
+
+    The processes add their gradients once per step, so each step takes as long as its
+    slowest share. With ``costs`` (per sample, e.g. valid tokens: the work is about linear in
+    them) each batch is dealt out largest first to the least loaded process (LPT); without,
+    every ``world``-th sample. Real windows are heavy-tailed (median 15 valid tokens, up to
+    ~110): strided halves of a 64-sample batch differ by ~20% in tokens on average, LPT halves
+    by ~0.2%. Either way the batches, and so the summed gradients, are the same.
+    """
     perm = torch.randperm(n, generator=gen).tolist()
-    return [perm[i:i + batch_size][group.rank::group.world] for i in range(0, n, batch_size)]
+    batches = [perm[i:i + batch_size] for i in range(0, n, batch_size)]
+    if costs is None or group.world == 1:
+        return [b[group.rank::group.world] for b in batches]
+    shares = []
+    for b in batches:
+        load = [0.0] * group.world
+        mine = []
+        # Stable sort: ties go by position in the batch, so every process deals the same.
+        for pos in np.argsort(-np.asarray(costs)[b], kind="stable"):
+            r = min(range(group.world), key=load.__getitem__)
+            load[r] += float(costs[b[pos]])
+            if r == group.rank:
+                mine.append(int(pos))
+        shares.append([b[pos] for pos in sorted(mine)])
+    return shares
+
+
+def _sample_costs(dataset: Dataset) -> np.ndarray | None:
+    """Per-sample work for :func:`_rank_batches`: valid tokens + 1, where the set tells them."""
+    counts = getattr(dataset, "token_counts", None)
+    return None if counts is None else np.asarray(counts(), np.float64) + 1.0
 
 
 def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset | None,
@@ -433,7 +461,7 @@ def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset
         # The same shuffled batches whatever the number of processes; each takes its share.
         loader = DataLoader(train_dataset, collate_fn=collate, num_workers=cfg.num_workers,
                             batch_sampler=_rank_batches(len(train_dataset), cfg.batch_size, gen,
-                                                        group),
+                                                        group, _sample_costs(train_dataset)),
                             worker_init_fn=_seed_worker if cfg.num_workers else None)
         model.train()
         sums = torch.zeros(6, dtype=torch.float64)  # loss, trigger, action, target, correct, n
@@ -441,10 +469,10 @@ def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset
                    disable=not show)
         for batch in bar:
             batch = _to(batch, device)
+            # The whole batch's counts travel while the forward runs (one wait per step less).
+            counted = group.start_sum(label_counts(batch)) if group.world > 1 else None
             output = model(batch, trim=cfg.trim)
-            totals = None
-            if group.world > 1:
-                totals = group.all_sum(loss_counts(output, batch))
+            totals = None if counted is None else counted()
             loss, parts = tfvt_loss(output, batch, trigger_weight=cfg.trigger_weight,
                                     action_choices=choices, totals=totals)
             opt.zero_grad(set_to_none=True)

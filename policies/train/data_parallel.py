@@ -74,6 +74,21 @@ class Group:
             dist.all_reduce(tensor, op=dist.ReduceOp.SUM)
         return tensor
 
+    def start_sum(self, tensor: torch.Tensor) -> Callable[[], torch.Tensor]:
+        """Begin summing ``tensor`` over the group, in place; call the result to wait for it.
+
+        Lets a process go on computing while the sum travels (one process: nothing to wait).
+        """
+        if self.world == 1:
+            return lambda: tensor
+        work = dist.all_reduce(tensor, op=dist.ReduceOp.SUM, async_op=True)
+
+        def wait() -> torch.Tensor:
+            work.wait()
+            return tensor
+
+        return wait
+
     def gather(self, obj: Any) -> list[Any]:
         """Every process's ``obj``, in rank order (picklable objects)."""
         if self.world == 1:
@@ -105,10 +120,8 @@ class Group:
         offset = 0
         for p, g, ok in zip(params, grads, used.tolist()):
             n = g.numel()
-            if ok:
-                p.grad = flat[offset:offset + n].view_as(p).clone()
-            else:
-                p.grad = None
+            # Views of this step's fresh buffer (no copy): nothing else holds it.
+            p.grad = flat[offset:offset + n].view_as(p) if ok else None
             offset += n
 
 

@@ -48,6 +48,10 @@ class EpochConcat(ConcatDataset):
             d.set_epoch(epoch)
         self.cumulative_sizes = self.cumsum(self.datasets)
 
+    def token_counts(self) -> np.ndarray:
+        """Valid tokens per sample, the parts' counts in order (data-parallel load balance)."""
+        return np.concatenate([d.token_counts() for d in self.datasets])
+
 
 def build_model(preset: str, feature_dim: int, history: int, ablate: Sequence[str] = (),
                 library: ActionLibrary | None = None, self_memory: bool = False,

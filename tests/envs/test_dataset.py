@@ -151,6 +151,8 @@ def test_sampling_positives_negatives_and_split(dataset):
     assert len(test) == len(idx.positives) + len(idx.negatives)
     # Packed features: the valid tokens' rows of the dense window, in the mask's row-major
     # order, as stored (float16); everything else as in the dense window.
+    counts = test.token_counts()
+    assert [int(test[i]["mask"].sum()) for i in range(0, len(test), 7)] == counts[::7].tolist()
     packed = WindowSamples(ds, None, 10, balanced=False, packed_features=True)
     for i in (0, len(test) // 2, len(test) - 1):
         dense, pk = test[i], packed[i]

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from policies.model.inference import decide, run_model, to_batch
-from policies.model.losses import tfvt_loss
+from policies.model.losses import label_counts, loss_counts, tfvt_loss
 from policies.model.packing import attention_masks, build_layout
 from policies.model.tfvt import (
     NEG_LOGIT,
@@ -195,6 +195,17 @@ def test_packed_features_give_the_same_outputs(trim):
     empty = {**obs, "mask": torch.zeros_like(obs["mask"])}
     assert_outputs_close(run(model, empty, trim=trim), run(model, packed(empty), trim=trim),
                          atol=0.0)
+
+
+def test_label_counts_equal_the_counts_of_the_output():
+    model = make_model()
+    obs = make_obs(6, seed=11)
+    obs["mask"][2, -1] = 0  # nobody in sample 2's latest frame
+    obs["classes"][3, -1, :2] = 2  # not persons
+    obs["trigger"] = torch.tensor([1.0, 0.0, 1.0, 1.0, 0.0, 1.0])
+    counts = label_counts(obs)
+    assert torch.equal(counts, loss_counts(run(model, obs), obs))
+    assert counts[0] == 6 and counts[1] == 4
 
 
 def test_packed_features_of_the_wrong_count_are_refused():

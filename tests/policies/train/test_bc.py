@@ -43,6 +43,10 @@ class Toy(Dataset):
     def __len__(self) -> int:
         return self.n
 
+    def token_counts(self) -> np.ndarray:
+        """Valid tokens per sample (data-parallel training balances its shares by them)."""
+        return np.array([int(self[i]["mask"].sum()) for i in range(self.n)])
+
     def __getitem__(self, i: int) -> dict:
         g = np.random.default_rng([self.seed, i])  # labels fixed per index
         noise = np.random.default_rng([self.seed, i, self.epoch])
@@ -207,6 +211,23 @@ def test_training_on_packed_features_equals_dense(tmp_path):
     for dense, packed in zip(*runs):
         for key in ("train_loss", "val_loss", "val_trigger_ap"):
             assert packed[key] == pytest.approx(dense[key], rel=1e-6, abs=1e-7), key
+
+
+def test_data_parallel_shares_partition_each_batch_and_balance_its_tokens():
+    from policies.train.bc import _rank_batches
+    from policies.train.data_parallel import Group
+
+    # Heavy-tailed, as real windows' valid tokens (median ~15, a few near 100).
+    costs = np.round(np.random.default_rng(0).lognormal(2.7, 0.6, 200)) + 1
+    strided, balanced = [], []
+    for per_rank, store in ((None, strided), (costs, balanced)):
+        shares = [_rank_batches(200, 64, torch.Generator().manual_seed(5), Group(r, 2),
+                                per_rank) for r in (0, 1)]
+        one = _rank_batches(200, 64, torch.Generator().manual_seed(5), Group(), per_rank)
+        for whole, a, b in zip(one, *shares):
+            assert sorted(a + b) == sorted(whole) and not set(a) & set(b)
+            store.append(abs(costs[a].sum() - costs[b].sum()) / costs[whole].sum())
+    assert np.mean(balanced) < 0.02 < np.mean(strided)
 
 
 class FailsInWorker(Toy):
