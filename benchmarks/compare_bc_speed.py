@@ -53,6 +53,49 @@ def _run(tree: Path, data: Path, script: Path) -> list[float]:
     return json.loads(out.strip().splitlines()[-1])
 
 
+def parts(data: Path) -> None:
+    """The parts of the change, each measured alone on ``data`` (this tree's code)."""
+    import time
+
+    import numpy as np
+    import torch
+
+    from envs.dataset import EpisodeDataset, WindowSamples
+    from policies.train.bc import _rank_batches, _sample_costs, collate
+    from policies.train.data_parallel import Group
+
+    ds = EpisodeDataset(data)
+    idx = np.random.default_rng(0).permutation(
+        len(WindowSamples(ds, None, 10, balanced=True, negatives_per_positive=4)))[:640]
+    for packed in (False, True):
+        w = WindowSamples(ds, None, 10, balanced=True, negatives_per_positive=4,
+                          packed_features=packed)
+        t = time.perf_counter()
+        for i in range(0, 640, 64):
+            collate([w[int(j)] for j in idx[i:i + 64]])
+        print(f"load and batch 64 windows, {'packed' if packed else 'dense'}: "
+              f"{(time.perf_counter() - t) / 10 * 1e3:.1f} ms")
+    costs = _sample_costs(w)
+    for name, c in (("every other sample", None), ("by valid tokens (LPT)", costs)):
+        halves = [_rank_batches(len(w), 64, torch.Generator().manual_seed(0), Group(r, 2), c)
+                  for r in (0, 1)]
+        gap = [abs(costs[a].sum() - costs[b].sum()) / (costs[a].sum() + costs[b].sum())
+               for a, b in zip(*halves) if len(a) + len(b) == 64]
+        print(f"2 processes' token gap, {name}: {2 * np.mean(gap):.1%} of a half")
+    n, reps = 3_000_000, 5
+    draws = {"one int16 draw per element (before)":
+             lambda: torch.empty(n, dtype=torch.int16).random_(0, 32768),
+             "one int64 draw per 4 elements (now)":
+             lambda: torch.empty(n // 4, dtype=torch.int64).random_(-2**63, None)}
+    for name, draw in draws.items():
+        draw()
+        t = time.perf_counter()
+        for _ in range(reps):
+            draw()
+        print(f"dropout mask of {n:,} elements, {name}: "
+              f"{(time.perf_counter() - t) / reps * 1e3:.1f} ms")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("old", help="the commit to compare with (e.g. a hash or HEAD~3)")
@@ -60,6 +103,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--episodes", type=int, default=160,
                     help="A-lobby episodes of data (160: ~2,200 windows per epoch)")
     ap.add_argument("--data", help="dataset folder to make or reuse (default: temporary)")
+    ap.add_argument("--parts", action="store_true",
+                    help="also time the parts alone in this tree: loading dense vs packed "
+                         "windows, the processes' token balance, the dropout mask draw")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(REPO))
     from lobby_sim.atomic_write import save_text
@@ -72,6 +118,8 @@ def main(argv: list[str] | None = None) -> None:
                             "a_lobby", "--episodes", str(args.episodes), "--seed", "0",
                             "--out", str(data), "--self-memory", "--workers", "2"],
                            cwd=REPO, check=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+        if args.parts:
+            parts(data)
         old = tmp / "old"
         subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-q", str(old),
                         args.old], check=True)

@@ -779,8 +779,8 @@ class EpisodeDataset:
         ``packed_features``: ``features`` holds only the V valid tokens, ``(V, D)`` as stored
         (float16), in the row-major order of ``mask`` (frame, then slot), which is the order
         the shard stores them in. Training reads windows so: a dense window is 91% padding
-        (~1.8 of 20 slots valid per frame), and building and batching it cost more than a
-        third of a data-parallel training step (:class:`policies.model.tfvt.TFVT` takes both).
+        (~1.8 of 20 slots valid per frame): loading and batching 64 dense windows costs
+        ~2.5x more (:class:`policies.model.tfvt.TFVT` takes both).
         """
         sh = self.shards[shard]
         m, d = self.max_tokens, self.feature_dim

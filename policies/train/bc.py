@@ -385,8 +385,9 @@ def _rank_batches(n: int, batch_size: int, gen: torch.Generator, group: Group,
     slowest share. With ``costs`` (per sample, e.g. valid tokens: the work is about linear in
     them) each batch is dealt out largest first to the least loaded process (LPT); without,
     every ``world``-th sample. Real windows are heavy-tailed (median 15 valid tokens, up to
-    ~110): strided halves of a 64-sample batch differ by ~20% in tokens on average, LPT halves
-    by ~0.2%. Either way the batches, and so the summed gradients, are the same.
+    ~110): strided halves of a 64-sample batch differ by ~16% of a half in tokens on average,
+    LPT halves by ~0.1% (``benchmarks/compare_bc_speed.py --parts``). Either way the batches,
+    and so the summed gradients, are the same.
     """
     perm = torch.randperm(n, generator=gen).tolist()
     batches = [perm[i:i + batch_size] for i in range(0, n, batch_size)]
