@@ -462,7 +462,8 @@ def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset
         # The same shuffled batches whatever the number of processes; each takes its share.
         loader = DataLoader(train_dataset, collate_fn=collate, num_workers=cfg.num_workers,
                             batch_sampler=_rank_batches(len(train_dataset), cfg.batch_size, gen,
-                                                        group, _sample_costs(train_dataset)),
+                                                        group, _sample_costs(train_dataset)
+                                                        if group.world > 1 else None),
                             worker_init_fn=_seed_worker if cfg.num_workers else None)
         model.train()
         sums = torch.zeros(6, dtype=torch.float64)  # loss, trigger, action, target, correct, n
