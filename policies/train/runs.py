@@ -210,9 +210,12 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
         processes = 0 if len(train_ds) * epochs >= PARALLEL_MIN_SAMPLES else 1
     if not in_progress:
         claim_run_folder(out, overwrite=overwrite, command=command)
+    # One process trains on one thread: two threads were only ~7% faster on idle cores and
+    # ~3x slower with another job on a core (docs/benchmarks.md, `lobby-sim bench model`:
+    # 256 vs 238 samples/s idle, 82 vs 262 with one core busy).
     cfg = BCConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
                    weight_decay=weight_decay, select_by="val_trigger_ap", progress=progress,
-                   num_threads=2, action_targets=action_targets, processes=processes)
+                   num_threads=1, action_targets=action_targets, processes=processes)
     t0 = time.perf_counter()
     result = train_bc(model, train_ds, val_ds if len(val_ds) else None, out, cfg, resume=resume,
                       library=library)
