@@ -244,9 +244,9 @@ def dropout(x: Tensor, p: float, training: bool) -> Tensor:
     ``F.dropout`` draws its mask with ``bernoulli_``, which cost ~15% of a cpu-preset training
     step on CPU (19 masks per step). Here one 64-bit draw over the full int64 range gives four
     uniform int16 lanes, four elements' masks: 3x cheaper than one int16 draw per element,
-    which was already half of ``bernoulli_`` (``benchmarks/compare_bc_speed.py --parts``). The drop probability is rounded to a multiple
-    of 2^-16 (0.1 -> 0.100006) and the scale matches the rounded probability, so the
-    expectation is exact.
+    which was already half of ``bernoulli_`` (``benchmarks/compare_bc_speed.py --parts``).
+    The drop probability is rounded to a multiple of 2^-16 (0.1 -> 0.100006) and the scale
+    matches the rounded probability, so the expectation is exact.
     """
     if not training or p <= 0.0:
         return x

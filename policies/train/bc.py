@@ -75,10 +75,10 @@ class BCConfig:
             restored afterwards. Only with ``processes == 1``: each data-parallel process
             uses one thread.
         processes: data-parallel training processes (:mod:`policies.train.data_parallel`):
-            each runs half (a 1/processes share) of every batch on one thread and the
-            gradients are summed, so the result is the one-process result (dropout masks
-            aside). ``0`` = one per usable core, at most 2 (a small model scales no further
-            on CPU).
+            each runs a share of every batch (balanced by valid tokens where the dataset
+            has ``token_counts()``) on one thread and the gradients are summed, so the
+            result is the one-process result (dropout masks aside). ``0`` = one per
+            usable core, at most 2 (a small model scales no further on CPU).
         val_batch_size: batch size of validation (None = 2 × batch_size).
         select_by: ``"val_loss"`` (lowest) or ``"val_trigger_ap"`` (highest) picks ``best.pt``.
         trim: token trimming mode passed to :meth:`TFVT.forward`.

@@ -4,8 +4,9 @@ Why processes and not threads: the cpu preset's layers are small (a 64-sample ba
 valid tokens of width 128), so torch's intra-op threads scale poorly on them (2 threads trained
 ~1.25x faster than 1), and when another process takes one of the two cores, every one of a
 step's hundreds of parallel regions waits for the descheduled thread: training fell from ~300 to
-~20 samples/s. Two single-threaded processes each run half of every batch and add their
-gradients once per step; when a core is taken they slow down to the share of the machine they
+~20 samples/s. Two single-threaded processes each run a share of every batch (balanced by its
+windows' valid tokens, :func:`policies.train.bc._rank_batches`) and add their gradients once
+per step; when a core is taken they slow down to the share of the machine they
 get, nothing more.
 
 The result is the single-process result: each process's loss terms are its sums divided by the
