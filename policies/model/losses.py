@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from policies.model.tfvt import TFVTOutput
+from policies.model.tfvt import TFVTOutput, latest_person_slots
 
 __all__ = ["label_counts", "loss_counts", "tfvt_loss"]
 
@@ -47,13 +47,13 @@ def loss_counts(output: TFVTOutput, labels: Mapping[str, Tensor]) -> Tensor:
 def label_counts(batch: Mapping[str, Tensor]) -> Tensor:
     """:func:`loss_counts` from the batch alone, before the model has run.
 
-    The person slots of the latest frame are the valid tokens of class 1 there (the model's
-    ``target_mask``). Data-parallel training sums these over its processes while the forward
-    runs, instead of waiting for each other between the forward and the backward.
+    The labelled person slots are the model's ``target_mask`` (:func:`latest_person_slots`).
+    Data-parallel training sums these over its processes while the forward runs, instead of
+    waiting for each other between the forward and the backward.
     """
     y = batch["trigger"].to(torch.float32).reshape(-1)
-    mask = batch["mask"][:, -1]
-    persons = (mask if mask.dtype == torch.bool else mask != 0) & (batch["classes"][:, -1] == 1)
+    mask = batch["mask"] if batch["mask"].dtype == torch.bool else batch["mask"] != 0
+    persons = latest_person_slots(mask, batch["classes"])
     pairs = (persons.to(torch.float32) * y[:, None]).sum()
     return torch.stack([torch.tensor(float(y.numel())), y.sum().cpu(), pairs.cpu()])
 

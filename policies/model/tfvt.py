@@ -64,6 +64,7 @@ __all__ = [
     "TFVTConfig",
     "TFVTOutput",
     "box_sin_embedding",
+    "latest_person_slots",
     "load_checkpoint",
     "NEG_LOGIT",
     "SELF_MEMORY_DIM",
@@ -415,6 +416,16 @@ class _PostLNBlock(nn.Module):
         return take_rows(a.transpose(1, 2).reshape(bsz * n_q, d), out_pos)
 
 
+def latest_person_slots(mask: Tensor, classes: Tensor) -> Tensor:
+    """(B, M) bool: the latest frame's valid person tokens, the only possible targets.
+
+    Args:
+        mask: (B, N, M) bool validity.
+        classes: (B, N, M) class ids (1 = person).
+    """
+    return mask[:, -1] & (classes[:, -1] == 1)
+
+
 def _take_packed(packed: Tensor, mask: Tensor, src: Tensor, feature_dim: int) -> Tensor:
     """The active tokens' rows of packed features (valid tokens only, mask's row-major order).
 
@@ -670,7 +681,7 @@ class TFVT(nn.Module):
             slot_valid = slot_valid.index_select(0, lay.order)
         any_valid = mask[:, -1].any(dim=1, keepdim=True)
         pooled = torch.where(any_valid, pooled, self.empty_pool.expand_as(pooled))
-        target_mask = mask[:, -1] & (classes[:, -1] == 1)
+        target_mask = latest_person_slots(mask, classes)
 
         tokens = None
         if return_tokens:
@@ -710,7 +721,7 @@ class TFVT(nn.Module):
             0, where, h[latest] + ctx).view(bsz, n_slots, d)
         slot_valid = torch.zeros(bsz * n_slots, dtype=torch.bool, device=dev).index_fill_(
             0, where, True).view(bsz, n_slots)
-        target_mask = mask[:, -1] & (classes[:, -1] == 1)
+        target_mask = latest_person_slots(mask, classes)
         return SceneEncoding(pooled, slot_outputs, slot_valid, target_mask, None)
 
     def _latest_frame(self, h_last: Tensor, lay: Layout, n_slots: int
