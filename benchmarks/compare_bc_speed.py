@@ -1,6 +1,6 @@
 """BC training speed of two commits, measured alternately on the same real data.
 
-``python benchmarks/compare_bc_speed.py OLD_COMMIT [--rounds 3] [--episodes 40]``
+``python benchmarks/compare_bc_speed.py OLD_COMMIT [--rounds 3] [--episodes 160] [--parts]``
 
 This machine's speed drifts by tens of percent within an hour, so a speed-up is only seen by
 running both versions in turns, several times, within minutes. The script generates (or reuses)
@@ -65,19 +65,18 @@ def parts(data: Path) -> None:
     from policies.train.data_parallel import Group
 
     ds = EpisodeDataset(data)
-    idx = np.random.default_rng(0).permutation(
-        len(WindowSamples(ds, None, 10, balanced=True, negatives_per_positive=4)))[:640]
-    for packed in (False, True):
-        w = WindowSamples(ds, None, 10, balanced=True, negatives_per_positive=4,
-                          packed_features=packed)
+    windows = {packed: WindowSamples(ds, None, 10, balanced=True, negatives_per_positive=4,
+                                     packed_features=packed) for packed in (False, True)}
+    idx = np.random.default_rng(0).permutation(len(windows[True]))[:640]
+    for packed, w in windows.items():
         t = time.perf_counter()
         for i in range(0, 640, 64):
             collate([w[int(j)] for j in idx[i:i + 64]])
         print(f"load and batch 64 windows, {'packed' if packed else 'dense'}: "
               f"{(time.perf_counter() - t) / 10 * 1e3:.1f} ms")
-    costs = _sample_costs(w)
+    costs = _sample_costs(windows[True])
     for name, c in (("every other sample", None), ("by valid tokens (LPT)", costs)):
-        halves = [_rank_batches(len(w), 64, torch.Generator().manual_seed(0), Group(r, 2), c)
+        halves = [_rank_batches(len(costs), 64, torch.Generator().manual_seed(0), Group(r, 2), c)
                   for r in (0, 1)]
         gap = [abs(costs[a].sum() - costs[b].sum()) / (costs[a].sum() + costs[b].sum())
                for a, b in zip(*halves) if len(a) + len(b) == 64]
