@@ -279,6 +279,17 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         Returns:
             ``(reward, terminated, truncated)`` of the step.
         """
+        self._simulate(action)
+        self._observe()
+        return self._outcome(action)
+
+    def _simulate(self, action: ActionArray) -> None:
+        """The first half of :meth:`_advance`: start the action and advance the world 0.25 s.
+
+        The vector env runs this for every lobby, observes them all with one batched sensor
+        call (:func:`lobby_sim.tokens_batch.observe_many`, then :meth:`_take_frame` each), and
+        finishes with :meth:`_outcome`; the same steps as :meth:`_advance`.
+        """
         if self.world is None:
             raise RuntimeError("step() called before reset()")
         action_id, target_slots = self._validate(action)
@@ -286,7 +297,9 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
         for _ in range(self._substeps):
             self.world.step(self._dt)
         self._missed = self._departures()
-        self._observe()
+
+    def _outcome(self, action: ActionArray) -> tuple[float, bool, bool]:
+        """The end of :meth:`_advance`: ``(reward, terminated, truncated)`` of the step."""
         return self._reward(action), self._is_terminated(), self._is_truncated()
 
     # ---------------------------------------------------------------------------------
@@ -467,7 +480,13 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
 
     def _observe(self) -> None:
         snap = self.world.snapshot()
-        frame = self.sensor.observe(snap, self._sensor_rng)
+        self._take_frame(snap, self.sensor.observe(snap, self._sensor_rng))
+
+    def _take_frame(self, snap: WorldSnapshot, frame: TokenFrame) -> None:
+        """Take in the frame the sensor made of ``snap`` with this env's ``_sensor_rng``.
+
+        It goes into the frame rings, self-memory, the visitors' bookkeeping and the expert.
+        """
         self.last_snapshot, self.last_frame = snap, frame
         # A ring buffer of frames: writing one frame costs one frame, not a shift of N.
         slot = self._head

@@ -5,9 +5,11 @@
 ``processes=P > 1``, a :class:`envs.vector_processes.ProcessLobbyVectorEnv` that splits the B
 lobbies over P worker processes and reads their observations from shared memory.
 
-What it saves over ``SyncVectorEnv``: each lobby writes its frames straight into the batch arrays
-(one copy of the ring buffer instead of the single env's copy plus the stack's), and float16
-features (``features_dtype="float16"``) halve what is copied and sent. The lobbies themselves
+What it saves over ``SyncVectorEnv``: the sensor observes all lobbies in one batched call
+(:func:`lobby_sim.tokens_batch.observe_many`, bit-identical to observing them one by one; the
+lobbies of one scenario share one sensor), each lobby writes its frames straight into the batch
+arrays (one copy of the ring buffer instead of the single env's copy plus the stack's), and
+float16 features (``features_dtype="float16"``) halve what is copied and sent. The lobbies
 are :class:`envs.lobby_env.LobbyGreetingEnv` cores, so a batch is the single env B times, bit
 for bit: lobby i of ``reset(seed=s)`` equals ``LobbyGreetingEnv`` reset with ``seed=s + i``
 (Gymnasium's convention for vector seeds), tested against ``SyncVectorEnv``.
@@ -30,6 +32,7 @@ from gymnasium.vector.utils import batch_space
 
 from envs.lobby_env import LobbyGreetingEnv
 from lobby_sim.actions import ActionLibrary, default_library
+from lobby_sim.tokens_batch import observe_many
 
 
 def vector_seeds(seed: int | Sequence[int | None] | None, num_envs: int) -> list[int | None]:
@@ -176,6 +179,12 @@ class LobbyVectorEnv(PerLobbyVectorEnv):
         self.envs = [LobbyGreetingEnv(actions=actions, **env_kwargs)
                      for _ in range(self.num_envs)]
         first = self.envs[0]
+        # One sensor for all lobbies of a scenario (it keeps no per-episode state), so that
+        # step() can observe them in one batched call; a lobby reset into another scenario
+        # gets its own sensor and is observed in a call of its own.
+        for env in self.envs[1:]:
+            if env.cfg == first.cfg:
+                env.sensor = first.sensor
         self.render_mode = first.render_mode
         self.single_observation_space = first.observation_space
         self.single_action_space = first.action_space
@@ -240,13 +249,19 @@ class LobbyVectorEnv(PerLobbyVectorEnv):
         rewards = np.zeros(n, np.float64)
         terminated = np.zeros(n, bool)
         truncated = np.zeros(n, bool)
-        infos = []
+        infos: list[dict[str, Any]] = [{}] * n
         limit = self.max_episode_steps
+        stepping = []
         for i, env in enumerate(self.envs):
             if self._autoreset[i]:
-                infos.append(self._reset_lobby(i, None))
-                continue
-            rewards[i], terminated[i], truncated[i] = env._advance(actions[i])
+                infos[i] = self._reset_lobby(i, None)
+            else:
+                env._simulate(actions[i])
+                stepping.append(i)
+        self._observe_lobbies(stepping)
+        for i in stepping:
+            env = self.envs[i]
+            rewards[i], terminated[i], truncated[i] = env._outcome(actions[i])
             self._steps[i] += 1
             if limit is not None and self._steps[i] >= limit:
                 truncated[i] = True
@@ -256,10 +271,26 @@ class LobbyVectorEnv(PerLobbyVectorEnv):
                 final = {"final_obs": {k: v[i].copy() for k, v in self._obs.items()},
                          "final_info": info}
                 info = {**self._reset_lobby(i, None), **final}
-            infos.append(info)
+            infos[i] = info
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
             self._autoreset = terminated | truncated
         return rewards, terminated, truncated, infos
+
+    def _observe_lobbies(self, rows: Sequence[int]) -> None:
+        """Observe lobbies ``rows`` after :meth:`LobbyGreetingEnv._simulate`.
+
+        One batched sensor call per sensor; each lobby's noise comes from its own generator,
+        as in its own step.
+        """
+        groups: dict[int, list[int]] = {}
+        for i in rows:
+            groups.setdefault(id(self.envs[i].sensor), []).append(i)
+        for members in groups.values():
+            envs = [self.envs[i] for i in members]
+            snaps = [env.world.snapshot() for env in envs]
+            frames = observe_many(envs[0].sensor, snaps, [env._sensor_rng for env in envs])
+            for env, snap, frame in zip(envs, snaps, frames):
+                env._take_frame(snap, frame)
 
     def render(self) -> tuple[np.ndarray | None, ...] | None:
         """Each lobby's top-down picture (``render_mode="rgb_array"``), else None."""

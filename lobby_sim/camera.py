@@ -211,7 +211,7 @@ class Camera:
         pos = self.default_position if position is None else np.asarray(position, np.float64)
         yaw = self.default_yaw if yaw is None else float(yaw)
         g = self._geometry(np.asarray(points_xy, np.float64).reshape(-1, 2), z_bottom, z_top,
-                           width, pos, yaw, clip=clip)
+                           width, pos, math.cos(yaw), math.sin(yaw), clip=clip)
         return Projection(g[0], g[1], g[4])
 
     def _geometry(
@@ -221,12 +221,17 @@ class Camera:
         z_top: np.ndarray | float,
         width: np.ndarray | float,
         pos: np.ndarray,
-        yaw: float,
+        c: np.ndarray | float,
+        s: np.ndarray | float,
         clip: bool = True,
     ) -> tuple[np.ndarray, ...]:
-        """Boxes, depth, distance, bearing, in_view and image fraction of upright objects."""
+        """Boxes, depth, distance, bearing, in_view and image fraction of upright objects.
+
+        The camera pose is ``pos`` ((2,), or (n, 2) per row) looking along the yaw whose cosine
+        and sine are ``c`` and ``s`` (scalars, or (n,) per row: the batched sensor projects many
+        lobbies' objects in one call, with the same arithmetic per element).
+        """
         rel = pts - pos
-        c, s = math.cos(yaw), math.sin(yaw)
         depth = rel[:, 0] * c + rel[:, 1] * s
         # Right-hand lateral axis (forward rotated by -90 deg): image x grows to the right.
         lateral = rel[:, 0] * s - rel[:, 1] * c
@@ -291,32 +296,21 @@ class Camera:
         rel = pts - pos
         dist = np.hypot(rel[:, 0], rel[:, 1])
         bearing = np.arctan2(rel[:, 1], rel[:, 0])
-        rays = self._obstacle_candidates(pos, bearing, dist, w)
+        rays = ray_candidates(bearing, dist, w, *self.obstacle_extent(pos))
         rows = rays.any(axis=1)
         if candidates is not None:
             rows &= candidates
         for i in np.flatnonzero(rows):
-            vis[i] = self._ray_visibility(pos, pts[i], dist[i], zb[i], zt[i], w[i], rays[i])
+            vis[i] = self.ray_visibility(pos, pts[i], dist[i], zb[i], zt[i], w[i], rays[i])
         return vis
 
-    def _obstacle_candidates(
-        self, pos: np.ndarray, bearing: np.ndarray, dist: np.ndarray, width: np.ndarray
-    ) -> np.ndarray:
-        """(n, len(SAMPLE_OFFSETS)) bool: occlusion rays that may cross a nearer obstacle.
+    def obstacle_extent(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each sight-blocking obstacle as seen from ``pos`` (cached for the last position).
 
-        A cheap numpy pre-test on bearings, so that the (Python-level) ray casts run only where
-        an obstacle can be in the way; most rays in most frames need none.
+        Returns:
+            (centre, half, near), each (K,): the bearing of its centre [rad], its angular
+            half-width [rad] and its nearest distance [m].
         """
-        centre, half, near = self._obstacle_extent(pos)
-        d = np.maximum(dist, 1e-6)[:, None]
-        # Bearing of each sample point (offset across the line of sight, counter-clockwise).
-        ang = bearing[:, None] + np.arctan2(SAMPLE_OFFSETS[None, :] * width[:, None], d)
-        diff = np.abs((ang[:, :, None] - centre + math.pi) % (2 * math.pi) - math.pi)
-        hit = (diff <= half + 1e-3) & (d[:, :, None] > near)
-        return hit.any(axis=2)
-
-    def _obstacle_extent(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Bearing of the centre, angular half-width and nearest distance of each obstacle."""
         key = (float(pos[0]), float(pos[1]))
         if self._extent_key == key and self._extent is not None:
             return self._extent
@@ -346,7 +340,7 @@ class Camera:
         self._extent = (np.array(centre), np.array(half), np.array(near))
         return self._extent
 
-    def _ray_visibility(
+    def ray_visibility(
         self, pos: np.ndarray, pt: np.ndarray, dist: float, zb: float, zt: float, w: float,
         rays: np.ndarray,
     ) -> float:
@@ -458,7 +452,8 @@ class Camera:
         else:
             pts = np.asarray(snap.positions, np.float64).reshape(-1, 2)
             zb, zt, w = np.zeros(p), top, pw
-        boxes, depth, dist, bearing, in_view, frac = self._geometry(pts, zb, zt, w, pos, yaw)
+        boxes, depth, dist, bearing, in_view, frac = self._geometry(
+            pts, zb, zt, w, pos, math.cos(yaw), math.sin(yaw))
 
         if o:
             # Objects of absent owners and phones that are down (pocket, bag) are not seen.
@@ -473,10 +468,10 @@ class Camera:
 
         obst = np.ones(p + o)
         if self.obstacles and in_view.any():
-            rays = self._obstacle_candidates(pos, bearing, dist, w)
+            rays = ray_candidates(bearing, dist, w, *self.obstacle_extent(pos))
             rows = rays.any(axis=1) & in_view
             for i in np.flatnonzero(rows):
-                obst[i] = self._ray_visibility(pos, pts[i], dist[i], zb[i], zt[i], w[i], rays[i])
+                obst[i] = self.ray_visibility(pos, pts[i], dist[i], zb[i], zt[i], w[i], rays[i])
         occluders = in_view.copy()
         occluders[p:] = False
         occ = self.person_occlusion(boxes, depth, occluders, in_view)
@@ -486,6 +481,32 @@ class Camera:
             bearing=bearing, in_view=in_view, image_fraction=frac, obstacle_visibility=obst,
             person_occlusion=occ, visibility=vis, owner_rows=owner_rows,
         )
+
+
+def ray_candidates(
+    bearing: np.ndarray, dist: np.ndarray, width: np.ndarray,
+    centre: np.ndarray, half: np.ndarray, near: np.ndarray,
+) -> np.ndarray:
+    """(n, len(SAMPLE_OFFSETS)) bool: occlusion rays that may cross a nearer obstacle.
+
+    A cheap numpy pre-test on bearings, so that the (Python-level) ray casts run only where an
+    obstacle can be in the way; most rays in most frames need none.
+
+    Args:
+        bearing: (n,) world-frame direction from the camera to each object [rad].
+        dist: (n,) ground distance from the camera [m].
+        width: (n,) object widths [m].
+        centre: obstacle bearings of :meth:`Camera.obstacle_extent`, (K,) for one camera
+            position, or (n, 1, K) per object (the batched sensor's lobbies).
+        half: their angular half-widths, shaped as ``centre``.
+        near: their nearest distances, shaped as ``centre``.
+    """
+    d = np.maximum(dist, 1e-6)[:, None]
+    # Bearing of each sample point (offset across the line of sight, counter-clockwise).
+    ang = bearing[:, None] + np.arctan2(SAMPLE_OFFSETS[None, :] * width[:, None], d)
+    diff = np.abs((ang[:, :, None] - centre + math.pi) % (2 * math.pi) - math.pi)
+    hit = (diff <= half + 1e-3) & (d[:, :, None] > near)
+    return hit.any(axis=2)
 
 
 def _obstacle_shape(body: pymunk.Body, o: Obstacle) -> pymunk.Shape:

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -95,6 +96,22 @@ MIN_VISIBILITY = 0.05
 
 FP_PERSON_SHARE = 0.25
 """Share of false positives labelled person."""
+
+
+class PersonFields(Protocol):
+    """The per-person fields the appearance latent reads (a :class:`WorldSnapshot` has them)."""
+
+    appearance: np.ndarray
+    genders: np.ndarray
+    age_groups: np.ndarray
+    heights: np.ndarray
+    body_yaw: np.ndarray
+    head_yaw: np.ndarray
+    phone_raised: np.ndarray
+    waving: np.ndarray
+    velocities: np.ndarray
+    talking: np.ndarray
+    sitting: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -157,6 +174,8 @@ class VisualTokenSensor:
         self.max_tokens = int(s.max_tokens)
         self.feature_dim = int(s.feature_dim)
         self.feature_scale = math.sqrt(self.feature_dim)
+        self.noise_dim = LATENT_DIM + HIDDEN_DIM + self.feature_dim
+        """Uniforms drawn per kept token for its feature noise (latent, hidden, output)."""
 
         # The frozen backbone: its own generator, so the map depends on backbone_seed alone.
         g = np.random.default_rng(s.backbone_seed)
@@ -225,6 +244,8 @@ class VisualTokenSensor:
 
         Draws from ``rng`` in a fixed order (clutter count, detection uniforms, box jitter,
         feature noise), so the same generator state gives an identical frame.
+        :func:`lobby_sim.tokens_batch.observe_many` does the same for many lobbies at once,
+        through the same stages (``_detectable`` ... ``_backbone``).
 
         Args:
             snap: the world state (the camera pose is the robot head's).
@@ -236,23 +257,14 @@ class VisualTokenSensor:
         view = self.camera.look(snap)
         p = view.num_persons
         vis = view.visibility
-        ok = vis >= MIN_VISIBILITY  # zero wherever not in view
-        if ok.shape[0] > p:
-            # Carried objects are only detectable while their owner is (not fully hidden); the
-            # camera already gives objects of absent owners zero visibility.
-            ok[p:] &= ok[view.owner_rows[p:]]
-        cand = np.flatnonzero(ok)
+        is_object = np.arange(vis.shape[0]) >= p
+        cand = np.flatnonzero(self._detectable(vis, view.owner_rows, is_object))
         n_c = cand.size
         k_fp = int(rng.poisson(self._fp_rate))
         u = rng.random((n_c + k_fp, 5))
 
-        # Misses: size (sqrt of the pixel area), visibility, light; base miss rate.
         b = view.boxes[cand]
-        size = np.sqrt((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) * self._area_px)
-        e = np.exp((self._size50 - size) / self._size_soft)
-        e += 1.0
-        e *= 1.0 + np.exp((self._vis50 - vis[cand]) / self._vis_soft)
-        hit = u[:n_c, 0] * e < 1.0 - self._miss
+        hit = self._detected(b, vis[cand], u[:n_c, 0])
         det = cand[hit]
         n_d = det.size
         r = n_d + k_fp
@@ -264,38 +276,14 @@ class VisualTokenSensor:
         boxes[:n_d] = b[hit]
         n_p = int(np.count_nonzero(det < p))  # persons come first in the view, so in det too
         if n_p < n_d:
-            ud = u[:n_c][hit][n_p:]
-            oc = snap.obj_class[det[n_p:] - p]
-            swap = self._confusable[oc] & (ud[:, 1] < self._confusion)
-            alt = self._confuse[oc, (ud[:, 2] < 0.5).view(np.int8)]
-            classes[n_p:n_d] = np.where(swap, alt, oc)
+            classes[n_p:n_d] = self._labelled(snap.obj_class[det[n_p:] - p],
+                                              u[:n_c][hit][n_p:])
         if k_fp:
-            uf = u[n_c:]
-            is_p = uf[:, 4] < FP_PERSON_SHARE
-            kind = ((uf[:, 4] - FP_PERSON_SHARE) * (5 / (1 - FP_PERSON_SHARE))).astype(np.int64)
-            classes[n_d:] = np.where(is_p, CLASS_PERSON, CLASS_BACKPACK + np.minimum(kind, 4))
-            # Small-ish clutter boxes inside the image; "person" clutter is tall and thin.
-            w = 0.02 + 0.10 * uf[:, 2]
-            h = np.minimum(w * self._aspect * (0.8 + 1.6 * uf[:, 3]) * (1.0 + is_p), 0.6)
-            x1 = (1 - w) * uf[:, 0]
-            y1 = (1 - h) * uf[:, 1]
-            fb = boxes[n_d:]
-            fb[:, 0] = x1
-            fb[:, 1] = y1
-            fb[:, 2] = x1 + w
-            fb[:, 3] = y1 + h
-
-        # Box jitter: corner noise proportional to the box size, then re-ordered and clipped.
-        bb = boxes.reshape(r, 2, 2)
-        size_xy = np.maximum(bb[:, 1] - bb[:, 0], 1e-3)
-        bb += rng.standard_normal((r, 2, 2)) * (self._jitter * size_xy)[:, None, :]
-        lo = np.minimum(bb[:, 0], bb[:, 1])
-        hi = np.maximum(bb[:, 0], bb[:, 1])
-        np.clip(lo, 0.0, 1.0, out=lo)
-        np.clip(hi, 0.0, 1.0, out=hi)
-        ext = hi - lo
+            classes[n_d:], boxes[n_d:] = self._clutter(u[n_c:])
+        lo, hi = self._jittered(boxes, rng.standard_normal((r, 2, 2)))
 
         # Top-M: persons first, then larger boxes.
+        ext = hi - lo
         order = np.lexsort((-(ext[:, 0] * ext[:, 1]), classes != CLASS_PERSON))
         order = order[: self.max_tokens]
         m = order.size
@@ -303,123 +291,229 @@ class VisualTokenSensor:
         rows = det[order[true]]  # view rows of the real detections kept, in slot order
         cls = classes[order]
 
+        person = rows < p
+        zt = np.empty((rows.size, LATENT_DIM), np.float32)
+        if person.any():
+            zt[person] = self._snapshot_latents(snap, view)[rows[person]]
+        if not person.all():
+            orow = rows[~person]
+            zt[~person] = self._object_latents(snap.obj_class[orow - p],
+                                               snap.appearance[view.owner_rows[orow]])
+        sigma = self._sigma(true, view.distance[rows], view.visibility[rows])
+        q = rng.random((m, self.noise_dim), dtype=np.float32)
+
         out = TokenFrame.empty(self.max_tokens, self.feature_dim)
-        out.features[:m] = self._features(snap, view, rows, true, cls, rng)
+        out.features[:m] = self._backbone(zt, true, cls, sigma, q, ((0, m),))
         out.boxes[:m, :2] = lo[order]
         out.boxes[:m, 2:] = hi[order]
         out.classes[:m] = cls
         out.mask[:m] = 1
         ids = snap.ped_ids[view.owner_rows[rows]]
         out.owner_ids[:m][true] = ids
-        out.person_ids[:m][true] = np.where(rows < p, ids, -1)
+        out.person_ids[:m][true] = np.where(person, ids, -1)
         out.false_positive[:m] = ~true
         out.distances[:m][true] = view.distance[rows]
         return out
 
     # ----------------------------------------------------------------------------------------
+    # The stages of observe(), on arrays: one lobby's rows, or many lobbies' concatenated.
 
-    def _features(
-        self,
-        snap: WorldSnapshot,
-        view: CameraView,
-        rows: np.ndarray,
-        true: np.ndarray,
-        classes: np.ndarray,
-        rng: np.random.Generator,
-    ) -> np.ndarray:
-        """(m, D) float32 features of the kept detections.
+    def _detectable(self, vis: np.ndarray, owner_rows: np.ndarray,
+                    is_object: np.ndarray) -> np.ndarray:
+        """(n,) bool: visible enough to be detected.
+
+        Carried objects are only detectable while their owner is (not fully hidden); the camera
+        already gives objects of absent owners (``owner_rows`` -1) zero visibility.
+        """
+        ok = vis >= MIN_VISIBILITY  # zero wherever not in view
+        if is_object.any():
+            owners = owner_rows[is_object]
+            ok[is_object] &= ok[np.maximum(owners, 0)] & (owners >= 0)
+        return ok
+
+    def _detected(self, boxes: np.ndarray, vis: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(n,) bool: which candidates the detector finds, given uniforms ``u`` (n,).
+
+        Misses grow with small boxes (sqrt of the pixel area), low visibility and bad light, on
+        top of the base miss rate.
+        """
+        size = np.sqrt((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]) * self._area_px)
+        e = np.exp((self._size50 - size) / self._size_soft)
+        e += 1.0
+        e *= 1.0 + np.exp((self._vis50 - vis) / self._vis_soft)
+        return u * e < 1.0 - self._miss
+
+    def _labelled(self, true_class: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(n,) class labels of detected objects: look-alikes confused, given uniforms (n, 5)."""
+        swap = self._confusable[true_class] & (u[:, 1] < self._confusion)
+        alt = self._confuse[true_class, (u[:, 2] < 0.5).view(np.int8)]
+        return np.where(swap, alt, true_class)
+
+    def _clutter(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Classes (k,) and boxes (k, 4) of false positives, given uniforms (k, 5).
+
+        Small-ish clutter boxes inside the image, mostly non-person; "person" clutter is tall
+        and thin.
+        """
+        is_p = u[:, 4] < FP_PERSON_SHARE
+        kind = ((u[:, 4] - FP_PERSON_SHARE) * (5 / (1 - FP_PERSON_SHARE))).astype(np.int64)
+        classes = np.where(is_p, CLASS_PERSON, CLASS_BACKPACK + np.minimum(kind, 4))
+        w = 0.02 + 0.10 * u[:, 2]
+        h = np.minimum(w * self._aspect * (0.8 + 1.6 * u[:, 3]) * (1.0 + is_p), 0.6)
+        x1 = (1 - w) * u[:, 0]
+        y1 = (1 - h) * u[:, 1]
+        boxes = np.empty((u.shape[0], 4))
+        boxes[:, 0] = x1
+        boxes[:, 1] = y1
+        boxes[:, 2] = x1 + w
+        boxes[:, 3] = y1 + h
+        return classes, boxes
+
+    def _jittered(self, boxes: np.ndarray,
+                  normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Box jitter: corner noise proportional to the box size, re-ordered and clipped.
 
         Args:
-            snap: the world state.
-            view: the camera view of ``snap``.
-            rows: (t,) view rows of the real detections, in slot order.
+            boxes: (r, 4) boxes, changed in place.
+            normal: (r, 2, 2) standard normal draws.
+
+        Returns:
+            (lo, hi), each (r, 2): the top-left and bottom-right corners.
+        """
+        bb = boxes.reshape(-1, 2, 2)
+        size_xy = np.maximum(bb[:, 1] - bb[:, 0], 1e-3)
+        bb += normal * (self._jitter * size_xy)[:, None, :]
+        lo = np.minimum(bb[:, 0], bb[:, 1])
+        hi = np.maximum(bb[:, 0], bb[:, 1])
+        np.clip(lo, 0.0, 1.0, out=lo)
+        np.clip(hi, 0.0, 1.0, out=hi)
+        return lo, hi
+
+    def _object_latents(self, true_class: np.ndarray, owner_appearance: np.ndarray
+                        ) -> np.ndarray:
+        """(n, LATENT_DIM) float32 latents of detected objects.
+
+        The class's prototype (the backbone sees what the object is, not what it was labelled
+        as) plus a share of the owner's identity.
+        """
+        zo = self._prototypes[true_class]
+        zo[:, ID] += (OWNER_SHARE * IDENTITY_GAIN * self.contrast_body) * owner_appearance
+        return zo
+
+    def _sigma(self, true: np.ndarray, distance: np.ndarray,
+               visibility: np.ndarray) -> np.ndarray:
+        """(m,) float32 feature-noise std per slot (relative to a unit-norm signal).
+
+        It grows with distance and occlusion; clutter is noised as a half-visible detection
+        3 m away.
+
+        Args:
+            true: (m,) bool, the slots holding real detections.
+            distance: (t,) their distances [m], t = number of true slots, in slot order.
+            visibility: (t,) their visible shares.
+        """
+        sigma = np.full(true.shape[0], self._noise * 1.6 * 1.75, np.float32)
+        sigma[true] = self._noise * (1.0 + distance / 5.0) * (2.5 - 1.5 * visibility)
+        return sigma
+
+    def _backbone(
+        self,
+        zt: np.ndarray,
+        true: np.ndarray,
+        classes: np.ndarray,
+        sigma: np.ndarray,
+        q: np.ndarray,
+        segments: tuple[tuple[int, int], ...],
+    ) -> np.ndarray:
+        """(m, D) float32 features of the kept slots: noisy latents through the backbone.
+
+        Args:
+            zt: (t, LATENT_DIM) latents of the true slots, in slot order.
             true: (m,) bool, the slots holding real detections (the others are clutter).
             classes: (m,) labelled classes of the slots.
-            rng: the sensor's noise stream.
+            sigma: (m,) noise std per slot (:meth:`_sigma`).
+            q: (m, noise_dim) float32 uniforms in [0, 1) for all feature noise, changed in place.
+            segments: ``(start, stop)`` row ranges of one lobby each. The products run per
+                segment in the same shapes as for a lobby on its own: BLAS picks its kernel by
+                the row count, and another kernel rounds differently.
         """
         m = true.size
-        p = view.num_persons
-        person = rows < p
-        n_obj = rows.size - int(np.count_nonzero(person))
-        if n_obj == 0:
-            zt = self._person_latents(snap, view)[rows]
-        else:
-            zt = np.empty((rows.size, LATENT_DIM), np.float32)
-            if n_obj < rows.size:
-                zt[person] = self._person_latents(snap, view)[rows[person]]
-            orow = rows[~person]
-            # The backbone sees what the object is, not what it was labelled as.
-            zo = self._prototypes[snap.obj_class[orow - p]]
-            zo[:, ID] += (OWNER_SHARE * IDENTITY_GAIN * self.contrast_body) * snap.appearance[
-                view.owner_rows[orow]]
-            zt[~person] = zo
-
-        # Noise std (relative to a unit-norm signal): grows with distance and occlusion.
-        # Clutter is noised as a half-visible detection 3 m away.
-        sigma = np.full(m, self._noise * 1.6 * 1.75, np.float32)
-        sigma[true] = self._noise * (1.0 + view.distance[rows] / 5.0) * (
-            2.5 - 1.5 * view.visibility[rows])
-
         # One draw for all feature noise: zero-mean uniform with unit std (cheaper than
         # Gaussian; its shape does not survive the backbone anyway).
-        d = self.feature_dim
-        q = rng.random((m, LATENT_DIM + HIDDEN_DIM + d), dtype=np.float32)
         q -= np.float32(0.5)
         q *= np.float32(math.sqrt(12.0))
         ql = q[:, :LATENT_DIM]
-        if rows.size == m:
+        if zt.shape[0] == m:
             z = zt + (0.6 * sigma)[:, None] * ql
         else:
             z = np.empty((m, LATENT_DIM), np.float32)
             z[true] = zt + (0.6 * sigma[true])[:, None] * ql[true]
             # Clutter: a random latent near the labelled class's prototype.
             z[~true] = 0.5 * self._prototypes[classes[~true]] + ql[~true]
-        h = z @ self._w1
+        h = np.empty((m, HIDDEN_DIM), np.float32)
+        f = np.empty((m, self.feature_dim), np.float32)
+        step = self._gemm_rows
+        for a, b in segments:
+            np.matmul(z[a:b], self._w1, out=h[a:b])
         h += self._b1
         np.tanh(h, out=h)
         h += (0.5 * sigma)[:, None] * q[:, LATENT_DIM:LATENT_DIM + HIDDEN_DIM]
-        f = np.empty((m, d), np.float32)
-        step = self._gemm_rows
-        for i in range(0, m, step):
-            np.matmul(h[i:i + step], self._w2, out=f[i:i + step])
+        for a, b in segments:
+            for i in range(a, b, step):
+                j = min(i + step, b)
+                np.matmul(h[i:j], self._w2, out=f[i:j])
         norm = np.sqrt(np.einsum("ij,ij->i", f, f))
         f *= (self.feature_scale / np.maximum(norm, 1e-6))[:, None]
         f += sigma[:, None] * q[:, LATENT_DIM + HIDDEN_DIM:]
         return f
 
-    def _person_latents(self, snap: WorldSnapshot, view: CameraView) -> np.ndarray:
-        """(P, LATENT_DIM) float32 latents of all persons of ``snap``.
+    def person_latents(self, people: PersonFields, bearing: np.ndarray,
+                       has_tie: np.ndarray) -> np.ndarray:
+        """(P, LATENT_DIM) float32 latents of persons.
 
         All rows at once: with tens of people, numpy's per-call cost dominates, so indexing every
         field down to the detected subset first would cost more than it saves.
+
+        Args:
+            people: the persons' fields, (P,) or (P, k) each: a :class:`WorldSnapshot`, or
+                several lobbies' persons concatenated (the batched sensor).
+            bearing: (P,) world-frame direction from the camera to each person [rad].
+            has_tie: (P,) bool, the person carries a tie.
         """
-        p = view.num_persons
+        p = bearing.shape[0]
         z = np.empty((p, LATENT_DIM), np.float32)
-        z[:, ID] = snap.appearance
-        z[:, A_FEMALE] = snap.genders == "female"
-        age = snap.age_groups
+        z[:, ID] = people.appearance
+        z[:, A_FEMALE] = people.genders == "female"
+        age = people.age_groups
         z[:, A_CHILD] = age == "child"
         z[:, A_SENIOR] = age == "senior"
-        z[:, A_HEIGHT] = snap.heights
-        z[:, A_TIE] = 0.0
-        if snap.obj_class.size:
-            z[view.owner_rows[p:][snap.obj_class == CLASS_TIE], A_TIE] = 1.0
+        z[:, A_HEIGHT] = people.heights
+        z[:, A_TIE] = has_tie
         # Orientation relative to the direction from the person to the camera.
-        to_cam = view.bearing[:p] + math.pi
+        to_cam = bearing + math.pi
         ang = np.empty((p, 2))
-        ang[:, 0] = snap.body_yaw
-        ang[:, 1] = snap.head_yaw
+        ang[:, 0] = people.body_yaw
+        ang[:, 1] = people.head_yaw
         ang -= to_cam[:, None]
         z[:, P_BODY_COS:P_HEAD_COS + 1:2] = np.cos(ang)
         z[:, P_BODY_SIN:P_HEAD_SIN + 1:2] = np.sin(ang)
-        z[:, P_PHONE] = snap.phone_raised
-        z[:, P_WAVING] = snap.waving
-        v = snap.velocities
+        z[:, P_PHONE] = people.phone_raised
+        z[:, P_WAVING] = people.waving
+        v = people.velocities
         z[:, P_WALKING] = np.minimum(np.hypot(v[:, 0], v[:, 1]), 2.0)
-        z[:, P_TALKING] = snap.talking
-        z[:, P_SITTING] = snap.sitting
+        z[:, P_TALKING] = people.talking
+        z[:, P_SITTING] = people.sitting
         z[:, CODE] = self._person_code
         # Gains and offsets per slot (contrast, centring, pose salience) in one pass.
         z *= self._person_gain
         z += self._person_offset
         return z
+
+    def _snapshot_latents(self, snap: WorldSnapshot, view: CameraView) -> np.ndarray:
+        """:meth:`person_latents` of every person of ``snap``."""
+        p = view.num_persons
+        has_tie = np.zeros(p, bool)
+        if snap.obj_class.size:
+            owners = view.owner_rows[p:][snap.obj_class == CLASS_TIE]
+            has_tie[owners[owners >= 0]] = True
+        return self.person_latents(snap, view.bearing[:p], has_tie)

@@ -6,7 +6,11 @@ this runs without the world. The baseline, measured in the same process, is one
 the least a frame could cost if it drew its noise naively. Ratios travel between machines better
 than microseconds do (this one is shared and its timings wander).
 
-Usage: ``lobby-sim bench sensor [--peds 10 30 100] [--feature-dim 512]``.
+The second table is the batched sensor (:func:`lobby_sim.tokens_batch.observe_many`, what the
+vector env uses) on B lobbies per call against the same B lobbies observed one by one, the two
+timed in turns: microseconds per lobby-frame and the speed-up.
+
+Usage: ``lobby-sim bench sensor [--peds 10 30 100] [--batch 8 32 128] [--feature-dim 512]``.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from lobby_sim.snapshot import (
     WorldSnapshot,
 )
 from lobby_sim.tokens import VisualTokenSensor
+from lobby_sim.tokens_batch import observe_many
 
 # (class, share of people carrying it, forward offset, lateral offset, z share of height, w, h)
 _CARRY = (
@@ -121,11 +126,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
 
     Returns:
         One dict per pedestrian count: ``pedestrians``, ``objects``, ``tokens``, ``us_per_frame``,
-        ``baseline_us``, ``ratio``.
+        ``baseline_us``, ``ratio``; then one per (pedestrian count, batch size): ``pedestrians``,
+        ``lobbies``, ``one_by_one_us``, ``batched_us`` (per lobby-frame), ``speedup``.
     """
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="a_lobby", help="preset name or YAML path")
     ap.add_argument("--peds", type=int, nargs="+", default=[10, 30, 100])
+    ap.add_argument("--batch", type=int, nargs="*", default=[8, 32, 128],
+                    help="lobbies per batched call (none: skip the batched table)")
     ap.add_argument("--feature-dim", type=int, default=512)
     ap.add_argument("--snapshots", type=int, default=16, help="distinct layouts per size")
     ap.add_argument("--seconds", type=float, default=0.3, help="minimum time per measurement")
@@ -153,6 +161,23 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
             tokens=float(np.mean(tokens)), us_per_frame=t * 1e6, baseline_us=baseline * 1e6,
             ratio=t / baseline))
 
+    batched = []
+    for n in args.peds:
+        for b in args.batch:
+            snaps = [synthetic_snapshot(cfg, n, layout_rng) for _ in range(b)]
+            rngs = [np.random.default_rng([3, k]) for k in range(b)]
+            one, many = math.inf, math.inf
+            for _ in range(args.repeats):  # in turns, so both see the same machine load
+                one = min(one, _time_per_call(
+                    lambda snaps=snaps, rngs=rngs: [sensor.observe(s, g)
+                                                    for s, g in zip(snaps, rngs)],
+                    args.seconds, 1))
+                many = min(many, _time_per_call(
+                    lambda snaps=snaps, rngs=rngs: observe_many(sensor, snaps, rngs),
+                    args.seconds, 1))
+            batched.append(dict(pedestrians=n, lobbies=b, one_by_one_us=one / b * 1e6,
+                                batched_us=many / b * 1e6, speedup=one / many))
+
     print(f"Visual-token sensor, {cfg.name}, D = {args.feature_dim}, M = {cfg.sensor.max_tokens}; "
           f"baseline = one 20x512 float32 normal draw = {baseline * 1e6:.1f} us")
     print()
@@ -161,7 +186,16 @@ def main(argv: list[str] | None = None) -> list[dict[str, float]]:
     for r in rows:
         print(f"| {r['pedestrians']} | {r['objects']:.1f} | {r['tokens']:.1f} | "
               f"{r['us_per_frame']:.1f} | {r['ratio']:.2f} |")
-    return rows
+    if batched:
+        print()
+        print("Batched (observe_many, bit-identical) vs one lobby at a time, us per lobby-frame:")
+        print()
+        print("| pedestrians | lobbies B | one by one | batched | speed-up |")
+        print("|---:|---:|---:|---:|---:|")
+        for r in batched:
+            print(f"| {r['pedestrians']} | {r['lobbies']} | {r['one_by_one_us']:.1f} | "
+                  f"{r['batched_us']:.1f} | {r['speedup']:.2f} |")
+    return rows + batched
 
 
 if __name__ == "__main__":
