@@ -46,16 +46,22 @@ import json
 import os
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from envs.recording import (  # noqa: F401  (re-exported: the dataset's own API)
+    FEATURE_KINDS,
+    VIDEO_SIZE,
+    record_episode,
+    record_episodes,
+    stored_feature_dim,
+)
 from lobby_sim.atomic_write import atomic_dir, save_json, save_npy
-from lobby_sim.config import INTENTIONS, to_dict
-from lobby_sim.privileged import PRIVILEGED_DIM, privileged_features
+from lobby_sim.config import to_dict
 
 SCHEMA_VERSION = 1
 """Version of the on-disk layout; bumped on any incompatible change."""
@@ -81,15 +87,8 @@ MEMORY_FILES = ("addressed", "robot")
 OPTIONAL_FILES = ("video", *MEMORY_FILES)
 """Shard files a dataset may lack (old datasets still load)."""
 
-FEATURE_KINDS: tuple[str, ...] = ("tokens", "privileged")
-"""What a dataset's ``features`` hold: the camera's appearance features (``tokens``, D values
-per token) or the ground-truth state of whom each token shows (``privileged``,
-:data:`lobby_sim.privileged.PRIVILEGED_DIM` values; the ceiling of issue #20)."""
-
-def stored_feature_dim(cfg, features: str) -> int:
-    """Values per token in ``features.npy``: the sensor's D, or the privileged state's."""
-    return cfg.sensor.feature_dim if features == "tokens" else PRIVILEGED_DIM
-
+DEFAULT_LOBBIES = 8
+"""Episodes a generation task runs side by side as the lobbies of one vector env."""
 
 NEGATIVE_MARGIN = 1.0
 """Negatives are steps at least this far from every expert trigger [s]."""
@@ -116,104 +115,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-VIDEO_SIZE = (64, 36)
-"""(width, height) of the stored camera rendering [px]."""
-
-
-def record_episode(env, seed: int, policy: str | Callable = "expert", video: bool = False,
-                   features: str = "tokens") -> dict[str, np.ndarray]:
-    """Run one episode and return the shard arrays (see the module docstring).
-
-    Args:
-        env: an (unwrapped) ``LobbyGreetingEnv``.
-        seed: the episode seed (``reset(seed=seed)``).
-        policy: "expert" (the expert acts), "random" (random actions now and then), or a
-            callable ``(obs, info) -> action`` (e.g. a learner, for DAgger); labels are always
-            the expert's.
-        video: also render the camera view at :data:`VIDEO_SIZE` every step.
-        features: "tokens" (the camera's features) or "privileged" (each token's ground-truth
-            state instead, :func:`lobby_sim.privileged.privileged_features`); the episode is
-            the same either way (the state is read, no random number drawn).
-    """
-    if not callable(policy) and policy not in ("expert", "random"):
-        raise ValueError(f"policy: expected 'expert', 'random' or a callable, got {policy!r}")
-    obs, info = env.reset(seed=seed)
-    action_rng = np.random.default_rng([seed, 7])
-    m = env.cfg.sensor.max_tokens
-    cols: dict[str, list] = {k: [] for k in SHARD_FILES if k != "frame_offsets"}
-    offsets = [0]
-    intent_index = {name: i for i, name in enumerate(INTENTIONS)}
-    trunc = False
-    frames_rgb = []
-    memory = "addressed" in obs  # an env with self_memory (v1)
-    if memory:
-        cols["addressed"], cols["robot"] = [], []
-    if video:
-        from lobby_sim.viz.camera_image import render_camera_image
-
-        video_rng = np.random.default_rng([seed, 11])
-    if features not in FEATURE_KINDS:
-        raise ValueError(f"features: expected one of {list(FEATURE_KINDS)}, got {features!r}")
-    while True:
-        frame, snap = env.last_frame, env.last_snapshot
-        if video:
-            frames_rgb.append(render_camera_image(snap, env.sensor.camera, VIDEO_SIZE,
-                                                  rng=video_rng))
-        valid = np.flatnonzero(frame.mask)
-        feats = frame.features if features == "tokens" else privileged_features(snap, frame)
-        cols["features"].append(feats[valid].astype(np.float16))
-        cols["boxes"].append(frame.boxes[valid])
-        cols["classes"].append(frame.classes[valid].astype(np.int8))
-        cols["slots"].append(valid.astype(np.int8))
-        cols["person_ids"].append(frame.person_ids[valid].astype(np.int32))
-        cols["owner_ids"].append(frame.owner_ids[valid].astype(np.int32))
-        cols["false_pos"].append(frame.false_positive[valid])
-        cols["intentions"].append(np.array(
-            [intent_index.get(info["intentions"][k], -1) for k in valid], np.int8))
-        offsets.append(offsets[-1] + len(valid))
-        if memory:  # the latest frame of the observation is the current one
-            cols["addressed"].append(obs["addressed"][-1][valid].astype(np.float16))
-            cols["robot"].append(obs["robot"][-1].astype(np.float16))
-        expert = info["expert_action"]
-        if callable(policy):
-            act = np.asarray(policy(obs, info), np.int64)
-        elif policy == "expert":
-            act = expert
-        else:
-            act = np.zeros(1 + m, np.int64)
-            if action_rng.random() < 0.05:  # act now and then, at random
-                act[0] = action_rng.integers(1, len(env.library))
-                act[1:] = action_rng.random(m) < 0.2
-        cols["expert"].append(expert.astype(np.int16))
-        cols["acted"].append(act.astype(np.int16))
-        cols["busy"].append(bool(snap.robot_busy))
-        cols["time"].append(np.float32(snap.time))
-        if trunc:
-            cols["reward"].append(np.float32(0.0))
-            break
-        obs, reward, term, trunc, info = env.step(act)
-        cols["reward"].append(np.float32(reward))
-    d = stored_feature_dim(env.cfg, features)
-    out = {
-        "frame_offsets": np.asarray(offsets, np.int64),
-        "features": np.concatenate(cols["features"]).reshape(-1, d),
-        "boxes": np.concatenate(cols["boxes"]).reshape(-1, 4).astype(np.float32),
-        "expert": np.stack(cols["expert"]),
-        "acted": np.stack(cols["acted"]),
-        "busy": np.asarray(cols["busy"], bool),
-        "reward": np.asarray(cols["reward"], np.float32),
-        "time": np.asarray(cols["time"], np.float32),
-    }
-    for k in ("classes", "slots", "person_ids", "owner_ids", "false_pos", "intentions"):
-        out[k] = np.concatenate(cols[k])
-    if video:
-        out["video"] = np.stack(frames_rgb)
-    if memory:
-        out["addressed"] = np.concatenate(cols["addressed"]).reshape(-1, 2)
-        out["robot"] = np.stack(cols["robot"])
-    return out
-
-
 def write_shard(root: Path, seed: int, arrays: dict[str, np.ndarray], job: str | None = None
                 ) -> dict[str, Any]:
     """Write one shard atomically (temp directory, then rename); return its meta.
@@ -236,22 +137,42 @@ def write_shard(root: Path, seed: int, arrays: dict[str, np.ndarray], job: str |
     return meta
 
 
-def _generate_one(args: tuple) -> tuple[int, dict[str, np.ndarray]]:
-    """One generation task: ``(seed, shard arrays)`` of one episode (written by the caller).
+def _generate_some(args: tuple) -> list[tuple[int, dict[str, np.ndarray]]]:
+    """One generation task: ``(seed, shard arrays)`` of each of its episodes (the caller writes
+    them).
 
-    Runs wherever the executor puts it (this process, a pool worker, a Ray worker); it writes
-    nothing, so a killed task leaves nothing behind and a retry makes the same arrays.
+    Several seeds run as the lobbies of one vector env (:func:`envs.recording.record_episodes`,
+    one batched sensor call per step), one seed in a single env; the arrays are the same
+    either way. Runs wherever the executor puts it (this process, a pool worker, a Ray
+    worker); it writes nothing, so a killed task leaves nothing behind and a retry makes the
+    same arrays.
     """
-    seed, policy, env_kwargs, video, features = args
-    if env_kwargs.get("_env") is not None:  # in-process: reuse the caller's env
-        return seed, record_episode(env_kwargs["_env"], seed, policy, video, features)
+    seeds, policy, env_kwargs, video, features = args
+    kwargs = dict(env_kwargs)
+    own_env = kwargs.pop("_env", None)
+    if len(seeds) > 1:
+        from envs.vector import LobbyVectorEnv
+
+        vec = LobbyVectorEnv(len(seeds), **kwargs)
+        try:
+            return list(zip(seeds, record_episodes(vec, seeds, policy, video, features)))
+        finally:
+            vec.close()
+    if own_env is not None:  # in-process: reuse the caller's env
+        return [(seeds[0], record_episode(own_env, seeds[0], policy, video, features))]
     import gymnasium as gym
 
     import envs  # noqa: F401  (registers the ids in a worker process)
 
-    kwargs = dict(env_kwargs)
     env = gym.make(env_id(kwargs.pop("self_memory", False)), **kwargs).unwrapped
-    return seed, record_episode(env, seed, policy, video, features)
+    return [(seeds[0], record_episode(env, seeds[0], policy, video, features))]
+
+
+def _chunks(seeds: list[int], lobbies: int, workers: int) -> list[list[int]]:
+    """``seeds`` in consecutive chunks of at most ``lobbies``, and at least one per worker
+    while there are seeds enough (so that no worker idles for want of a task)."""
+    size = max(1, min(lobbies, -(-len(seeds) // max(workers, 1))))
+    return [seeds[i:i + size] for i in range(0, len(seeds), size)]
 
 
 def env_id(self_memory: bool) -> str:
@@ -419,7 +340,7 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
              history: int = 10, overrides: dict[str, Any] | None = None,
              progress: bool = True, command: str = "", video: bool = False,
              ray: str | None = None, executor=None, self_memory: bool = False,
-             features: str = "tokens") -> dict[str, Any]:
+             features: str = "tokens", lobbies: int = DEFAULT_LOBBIES) -> dict[str, Any]:
     """Generate a dataset of ``episodes`` episodes with seeds ``seed .. seed+episodes-1``.
 
     Shards are independent and keyed by seed, so the work splits across processes (and
@@ -427,8 +348,10 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
     (and the corrupt ones again). The job (:func:`job_record`) is written to ``job.json``
     before the first shard; a resume must be the same job, with as many episodes or more.
 
-    Each episode is one task of an executor (:mod:`envs.executors`): this process, ``workers``
-    processes, or one Ray task per episode (``ray``). Tasks return their arrays and this
+    Up to ``lobbies`` episodes are one task of an executor (:mod:`envs.executors`): this
+    process, ``workers`` processes, or Ray tasks (``ray``). A task runs its episodes as the
+    lobbies of one vector env in lockstep (one batched sensor call per step; the shards are
+    identical to one episode at a time, ``lobbies=1``). Tasks return their arrays and this
     process writes every shard, so the shards (and their checksums) do not depend on where the
     episodes ran, and a resume may use another executor than the run it finishes. ``ray`` is
     a Ray address (``"local"`` starts a local cluster, ``"auto"`` joins this machine's,
@@ -462,6 +385,9 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
                            "(use --resume to finish it, or choose another --out)")
     if episodes < 1:
         raise ValueError(f"episodes: expected at least 1, got {episodes}")
+    if not isinstance(lobbies, int) or isinstance(lobbies, bool) or lobbies < 1:
+        raise ValueError(f"lobbies: expected a positive number of episodes per task, got "
+                         f"{lobbies!r}")
     own = executor is None
     if own:  # before anything is written: a missing extra or a bad address fails here
         from envs.executors import make_executor
@@ -518,7 +444,8 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
             done[s] = meta
     todo = [s for s in seeds if s not in done]
     t0 = time.perf_counter()
-    jobs = [(s, policy, env_kwargs, video, features) for s in todo]
+    jobs = [(chunk, policy, env_kwargs, video, features)
+            for chunk in _chunks(todo, lobbies, executor.workers)]
     if callable(policy) and executor.name == "processes" and executor.workers > 1:
         raise ValueError("workers: a callable policy runs in this process or on Ray only "
                          "(workers=1, or ray)")
@@ -526,9 +453,10 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
     if callable(policy) and executor.name == "serial":
         jobs = [(s, p, {**kw, "_env": env}, v, f) for s, p, kw, v, f in jobs]
     try:
-        for s, arrays in executor.imap_unordered(_generate_one, jobs):
-            done[s] = write_shard(root, s, arrays, key)
-            bar.update(1)
+        for results in executor.imap_unordered(_generate_some, jobs):
+            for s, arrays in results:
+                done[s] = write_shard(root, s, arrays, key)
+                bar.update(1)
         workers = executor.workers
         how = executor.name
     finally:

@@ -226,17 +226,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_generate(args: argparse.Namespace) -> int:
     """Write a dataset of tokenised episodes."""
-    from envs.dataset import generate
+    from envs.dataset import DEFAULT_LOBBIES, generate
 
     if args.episodes < 1:
         raise CliError(f"--episodes: expected at least 1, got {args.episodes}")
     if args.workers < 1:
         raise CliError(f"--workers: expected at least 1, got {args.workers}")
+    lobbies = DEFAULT_LOBBIES if args.lobbies is None else args.lobbies
+    if lobbies < 1:
+        raise CliError(f"--lobbies: expected at least 1, got {lobbies}")
     m = generate(args.out, args.scenario, args.episodes, args.seed, policy=args.policy,
                  workers=args.workers, resume=args.resume, history=args.history,
                  overrides=_overrides(args.set), video=args.video,
                  command=_command_line(args), ray=args.ray, self_memory=args.self_memory,
-                 features=args.features)
+                 features=args.features, lobbies=lobbies)
     g = m["generation"]
     rate = g["steps_per_second"]
     print(f"{args.out}: {len(m['seeds'])} episodes, {m['rows']['steps']} steps, "
@@ -558,6 +561,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", choices=("expert", "random"), default="expert",
                    help="who acts while recording (labels are always the expert's)")
     p.add_argument("--workers", type=int, default=1, help="processes")
+    p.add_argument("--lobbies", type=int, default=None,
+                   help="episodes a process runs side by side as the lobbies of one vector env"
+                        " (one batched sensor call per step; 1: one at a time; the episodes"
+                        " are the same either way; default: envs.dataset.DEFAULT_LOBBIES, 8)")
     p.add_argument("--resume", action="store_true",
                    help="finish an interrupted run: keep its valid episodes, make the rest")
     p.add_argument("--history", type=int, default=10, help="frames per observation N")
@@ -570,7 +577,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what each token's features hold: the camera's appearance features, "
                         "or the ground-truth state of whom it shows (a ceiling; "
                         "lobby_sim/privileged.py)")
-    _ray_arg(p, "one task per episode")
+    _ray_arg(p, "one task per --lobbies episodes")
 
     p = _command(sub, "train-bc", cmd_train_bc, "behaviour-clone TFVT on datasets")
     p.add_argument("--data", nargs="+", required=True, help="dataset directories")
@@ -672,7 +679,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None,
                    help="directory for online.md / .png / .json and manifest.json "
                         "(default: none, print the table only)")
-    _ray_arg(p, "one task per episode")
+    _ray_arg(p, "one task per --lobbies episodes")
 
     p = _command(sub, "table1", cmd_table1, "the paper's Table I, regenerated in simulation")
     p.add_argument("--scale", choices=("tiny", "small", "paper"), default="small",

@@ -165,11 +165,17 @@ def test_sampling_positives_negatives_and_split(dataset):
     assert set(tr).isdisjoint(va) and sorted(tr + va) == [0, 1, 2]
 
 
-def test_parallel_workers_give_the_same_shards(tmp_path, dataset):
-    par = tmp_path / "par"
-    generate(par, "a_lobby", episodes=3, seed=10, overrides=SMALL, progress=False, workers=2)
-    for sa, sb in zip(EpisodeDataset(par).shards, EpisodeDataset(dataset).shards):
-        assert sa.meta["sha256"] == sb.meta["sha256"]
+def test_parallel_workers_and_lobbies_give_the_same_shards(tmp_path, dataset):
+    # The fixture ran its 3 episodes as 3 lobbies of one vector env; 2 workers split them
+    # into tasks of 2 and 1; lobbies=1 runs each episode in a single env.
+    for name, kwargs in (("par", {"workers": 2}), ("one", {"lobbies": 1})):
+        generate(tmp_path / name, "a_lobby", episodes=3, seed=10, overrides=SMALL,
+                 progress=False, **kwargs)
+        for sa, sb in zip(EpisodeDataset(tmp_path / name).shards,
+                          EpisodeDataset(dataset).shards):
+            assert sa.meta["sha256"] == sb.meta["sha256"], name
+    with pytest.raises(ValueError, match="lobbies: expected a positive number"):
+        generate(tmp_path / "bad", "a_lobby", episodes=1, seed=0, lobbies=0, progress=False)
 
 
 # ------------------------------------------------------------------------------------------
@@ -180,7 +186,7 @@ def _interrupted(root, after=1, **kwargs):
     """Run a 3-episode job on ``root`` and interrupt it after ``after`` shards."""
     import envs.dataset as dataset_module
 
-    real, calls = dataset_module._generate_one, []
+    real, calls = dataset_module._generate_some, []
 
     def crash_after(args):
         if len(calls) == after:
@@ -189,9 +195,9 @@ def _interrupted(root, after=1, **kwargs):
         return real(args)
 
     with pytest.MonkeyPatch.context() as mp, pytest.raises(KeyboardInterrupt):
-        mp.setattr(dataset_module, "_generate_one", crash_after)
+        mp.setattr(dataset_module, "_generate_some", crash_after)
         generate(root, "a_lobby", **{"episodes": 3, "seed": 10, "overrides": SMALL,
-                                     "progress": False, **kwargs})
+                                     "progress": False, "lobbies": 1, **kwargs})
     return root
 
 

@@ -106,12 +106,25 @@ def pysocialforce(n: int, sim_seconds: float) -> tuple[float, float] | None:
     return steps / wall, steps * dt / wall
 
 
-def generation_rate(episodes: int = 2) -> float:
+GENERATION_SETUPS = (("1 process, one episode at a time", {"lobbies": 1}),
+                     ("1 process, 8 lobbies per task", {"lobbies": 8}),
+                     ("2 processes, 4 lobbies per task", {"lobbies": 4, "workers": 2}))
+"""How ``generation_rates`` runs the same job: (label, ``generate`` keyword arguments)."""
+
+
+def generation_rates(episodes: int = 8, rounds: int = 2) -> dict[str, float]:
+    """Steps per second of ``generate`` (a_lobby, expert labels, D 512) per setup: the best of
+    ``rounds``, the setups in turns so that each sees the same machine load."""
     from envs.dataset import generate
 
+    best = {label: 0.0 for label, _ in GENERATION_SETUPS}
     with tempfile.TemporaryDirectory() as tmp:
-        m = generate(Path(tmp) / "d", "a_lobby", episodes, 0, progress=False)
-    return m["generation"]["steps_per_second"]
+        for r in range(rounds):
+            for k, (label, kwargs) in enumerate(GENERATION_SETUPS):
+                m = generate(Path(tmp) / f"d{r}_{k}", "a_lobby", episodes, 0, progress=False,
+                             **kwargs)
+                best[label] = max(best[label], m["generation"]["steps_per_second"])
+    return best
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -135,7 +148,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         peer = pysocialforce(n, sim_seconds=30.0)
         rows.append({"n": n, "present": present, "single": rate, "vec2": vec, "batch": batch,
                      "procs": procs, "procs_b": sizes[-1], "psf": peer})
-    gen = generation_rate()
+    gen = generation_rates()
     print(f"baseline: {base / 1e3:.0f} k small numpy ops/s (same process)\n")
     print("Lobby-steps per second (one step of one lobby = 0.25 s simulated); 'x' = ratio to "
           "the single env in this run.\n")
@@ -153,7 +166,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
         psf = (f"{r['psf'][0]:.0f} | {best / r['psf'][0]:.2f}" if r["psf"]
                else "not installed | -")
         print(f"| {r['n']} | {r['present']:.1f} | {one:.0f} | {vec} | {bat} | {procs} | {psf} |")
-    print(f"\ndataset generation with expert labels: {gen:.0f} steps/s (one process)")
+    print("\nDataset generation with expert labels (a_lobby, 8 episodes, best of 2 in turns):\n")
+    print("| setup | steps/s | x one at a time |")
+    print("|---|---:|---:|")
+    first = next(iter(gen.values()))
+    for label, rate in gen.items():
+        print(f"| {label} | {rate:.0f} | {rate / first:.2f} |")
     print("goals (#17): native B 32 >= 5000 lobby-steps/s at 10 pedestrians on one core, "
           ">= 1.7x that over 2 processes; 100 pedestrians >= 5x PySocialForce")
     return rows

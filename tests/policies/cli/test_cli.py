@@ -21,6 +21,7 @@ def test_simulate_prints_a_summary_table(capsys):
     (["simulate", "--seconds", "-1"], "--seconds"),
     (["simulate", "--set", "sensor.light=7"], "sensor.light"),
     (["generate", "--episodes", "0", "--out", "x"], "--episodes"),
+    (["generate", "--episodes", "2", "--lobbies", "0", "--out", "x"], "--lobbies"),
     (["evaluate", "--run", "/nonexistent", "--data", "/nonexistent"], "manifest.json"),
     (["simulate", "--scenario", "/nonexistent/lobby.yaml"], "/nonexistent/lobby.yaml"),
     (["train-bc", "--data", "/nonexistent", "--out", "/nonexistent/run"], "manifest.json"),
