@@ -138,14 +138,13 @@ def write_shard(root: Path, seed: int, arrays: dict[str, np.ndarray], job: str |
 
 
 def _generate_some(args: tuple) -> list[tuple[int, dict[str, np.ndarray]]]:
-    """One generation task: ``(seed, shard arrays)`` of each of its episodes (the caller writes
-    them).
+    """One generation task: ``(seed, shard arrays)`` of each of its episodes.
 
-    Several seeds run as the lobbies of one vector env (:func:`envs.recording.record_episodes`,
-    one batched sensor call per step), one seed in a single env; the arrays are the same
-    either way. Runs wherever the executor puts it (this process, a pool worker, a Ray
-    worker); it writes nothing, so a killed task leaves nothing behind and a retry makes the
-    same arrays.
+    The caller writes them. Several seeds run as the lobbies of one vector env
+    (:func:`envs.recording.record_episodes`, one batched sensor call per step), one seed in a
+    single env; the arrays are the same either way. Runs wherever the executor puts it (this
+    process, a pool worker, a Ray worker); it writes nothing, so a killed task leaves nothing
+    behind and a retry makes the same arrays.
     """
     seeds, policy, env_kwargs, video, features = args
     kwargs = dict(env_kwargs)
@@ -169,8 +168,11 @@ def _generate_some(args: tuple) -> list[tuple[int, dict[str, np.ndarray]]]:
 
 
 def _chunks(seeds: list[int], lobbies: int, workers: int) -> list[list[int]]:
-    """``seeds`` in consecutive chunks of at most ``lobbies``, and at least one per worker
-    while there are seeds enough (so that no worker idles for want of a task)."""
+    """``seeds`` in consecutive chunks of at most ``lobbies`` each.
+
+    At least one chunk per worker while there are seeds enough, so that no worker idles for
+    want of a task.
+    """
     size = max(1, min(lobbies, -(-len(seeds) // max(workers, 1))))
     return [seeds[i:i + size] for i in range(0, len(seeds), size)]
 

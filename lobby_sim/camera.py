@@ -210,11 +210,11 @@ class Camera:
         """
         pos = self.default_position if position is None else np.asarray(position, np.float64)
         yaw = self.default_yaw if yaw is None else float(yaw)
-        g = self._geometry(np.asarray(points_xy, np.float64).reshape(-1, 2), z_bottom, z_top,
+        g = self.geometry(np.asarray(points_xy, np.float64).reshape(-1, 2), z_bottom, z_top,
                            width, pos, math.cos(yaw), math.sin(yaw), clip=clip)
         return Projection(g[0], g[1], g[4])
 
-    def _geometry(
+    def geometry(
         self,
         pts: np.ndarray,
         z_bottom: np.ndarray | float,
@@ -452,7 +452,7 @@ class Camera:
         else:
             pts = np.asarray(snap.positions, np.float64).reshape(-1, 2)
             zb, zt, w = np.zeros(p), top, pw
-        boxes, depth, dist, bearing, in_view, frac = self._geometry(
+        boxes, depth, dist, bearing, in_view, frac = self.geometry(
             pts, zb, zt, w, pos, math.cos(yaw), math.sin(yaw))
 
         if o:

@@ -132,7 +132,7 @@ def look_many(camera: Camera, snaps: Sequence[WorldSnapshot]) -> BatchView:
     cos = np.array([math.cos(y) for y in yaw])[lobby]
     sin = np.array([math.sin(y) for y in yaw])[lobby]
     pos = cam[lobby]
-    boxes, depth, dist, bearing, in_view, frac = camera._geometry(pts, zb, zt, w, pos, cos, sin)
+    boxes, depth, dist, bearing, in_view, frac = camera.geometry(pts, zb, zt, w, pos, cos, sin)
 
     if o.any():
         # Objects of absent owners and phones that are down (pocket, bag) are not seen.

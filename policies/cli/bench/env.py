@@ -113,8 +113,10 @@ GENERATION_SETUPS = (("1 process, one episode at a time", {"lobbies": 1}),
 
 
 def generation_rates(episodes: int = 8, rounds: int = 2) -> dict[str, float]:
-    """Steps per second of ``generate`` (a_lobby, expert labels, D 512) per setup: the best of
-    ``rounds``, the setups in turns so that each sees the same machine load."""
+    """Steps per second of ``generate`` (a_lobby, expert labels, D 512) per setup.
+
+    The best of ``rounds``; the setups run in turns, so that each sees the same machine load.
+    """
     from envs.dataset import generate
 
     best = {label: 0.0 for label, _ in GENERATION_SETUPS}
