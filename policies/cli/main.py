@@ -679,7 +679,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None,
                    help="directory for online.md / .png / .json and manifest.json "
                         "(default: none, print the table only)")
-    _ray_arg(p, "one task per --lobbies episodes")
+    _ray_arg(p, "one task per episode")
 
     p = _command(sub, "table1", cmd_table1, "the paper's Table I, regenerated in simulation")
     p.add_argument("--scale", choices=("tiny", "small", "paper"), default="small",

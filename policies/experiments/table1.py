@@ -228,8 +228,9 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
 
     Steps already done (a dataset with a manifest, a run with an evaluation) are reused, so an
     interrupted run continues where it stopped. With ``ray`` (a Ray address, ``"local"`` to
-    start a local cluster; :mod:`envs.executors`) the four datasets are generated on Ray, one
-    task per episode, and are the same as without; training and evaluation stay here.
+    start a local cluster; :mod:`envs.executors`) the four datasets are generated on Ray (a
+    task per few episodes, as :func:`envs.dataset.generate` splits them) and are the same as
+    without; training and evaluation stay here.
     """
     from envs.executors import make_executor
 
