@@ -74,30 +74,22 @@ class Projection(NamedTuple):
 
 
 @dataclass(frozen=True)
-class CameraView:
-    """What the camera sees in one snapshot: persons first (P rows), then carried objects (O rows).
+class RowMeasures:
+    """What the camera measures of upright objects, one row per person or carried object.
 
     Attributes:
-        num_persons: P; rows ``[:P]`` are ``snap`` pedestrians in order, rows ``[P:]`` objects.
-        position: (2,) camera position on the floor plan [m].
-        yaw: camera direction [rad].
-        boxes: (P + O, 4) normalised (x1, y1, x2, y2) clipped to the image (where in view).
-        depth: (P + O,) distance along the optical axis [m].
-        distance: (P + O,) ground-plane distance from the camera [m].
-        bearing: (P + O,) world-frame direction from the camera to the object [rad].
-        in_view: (P + O,) bool: in front, within range, mostly inside the image.
-        image_fraction: (P + O,) share of the unclipped box inside the image, in [0, 1].
-        obstacle_visibility: (P + O,) share not hidden by static obstacles, in [0, 1].
-        person_occlusion: (P + O,) share of the box hidden by nearer people, in [0, 1].
-        visibility: (P + O,) overall visible share: image fraction x obstacle visibility x
+        boxes: (R, 4) normalised (x1, y1, x2, y2) clipped to the image (where in view).
+        depth: (R,) distance along the optical axis [m].
+        distance: (R,) ground-plane distance from the camera [m].
+        bearing: (R,) world-frame direction from the camera to the object [rad].
+        in_view: (R,) bool: in front, within range, mostly inside the image.
+        image_fraction: (R,) share of the unclipped box inside the image, in [0, 1].
+        obstacle_visibility: (R,) share not hidden by static obstacles, in [0, 1].
+        person_occlusion: (R,) share of the box hidden by nearer people, in [0, 1].
+        visibility: (R,) overall visible share: image fraction x obstacle visibility x
             (1 - person occlusion); 0 where not in view (and for phones that are not raised).
-        owner_rows: (P + O,) row of the person in ``snap`` arrays (a person's own row; -1 for an
-            object whose owner is absent).
     """
 
-    num_persons: int
-    position: np.ndarray
-    yaw: float
     boxes: np.ndarray
     depth: np.ndarray
     distance: np.ndarray
@@ -107,6 +99,25 @@ class CameraView:
     obstacle_visibility: np.ndarray
     person_occlusion: np.ndarray
     visibility: np.ndarray
+
+
+@dataclass(frozen=True)
+class CameraView(RowMeasures):
+    """What the camera sees in one snapshot: persons first (P rows), then carried objects (O rows).
+
+    The R = P + O rows' measures are :class:`RowMeasures`'.
+
+    Attributes:
+        num_persons: P; rows ``[:P]`` are ``snap`` pedestrians in order, rows ``[P:]`` objects.
+        position: (2,) camera position on the floor plan [m].
+        yaw: camera direction [rad].
+        owner_rows: (P + O,) row of the person in ``snap`` arrays (a person's own row; -1 for an
+            object whose owner is absent).
+    """
+
+    num_persons: int
+    position: np.ndarray
+    yaw: float
     owner_rows: np.ndarray
 
 

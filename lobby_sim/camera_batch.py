@@ -22,6 +22,7 @@ from lobby_sim.camera import (
     OCCLUDER_DEPTH_MARGIN,
     WAIST_HEIGHT_SHARE,
     Camera,
+    RowMeasures,
     person_extent,
     ray_candidates,
 )
@@ -32,11 +33,11 @@ _OCCLUSION_PAIRS = 8192
 
 
 @dataclass(frozen=True)
-class BatchView:
-    """What the camera sees in B snapshots, as R rows.
+class BatchView(RowMeasures):
+    """What the camera sees in B snapshots, as R rows with :class:`RowMeasures`' measures.
 
-    The rows are lobby 0's persons, its objects, lobby 1's persons, and so on. Each per-row
-    array means what the :class:`CameraView` field of the same name means.
+    The rows are lobby 0's persons, its objects, lobby 1's persons, and so on: lobby b's rows
+    are what ``camera.look(snaps[b])`` gives.
 
     Attributes:
         start: (B + 1,) first row of each lobby; lobby b is rows ``start[b]:start[b + 1]``.
@@ -47,8 +48,6 @@ class BatchView:
             owner's, -1 where the owner is absent).
         classes: (R,) true class (persons ``CLASS_PERSON``, objects their ``obj_class``).
         ids: (R,) the ``ped_ids`` of the row's person (for objects the owner's; -1 if absent).
-        boxes, depth, distance, bearing, in_view, image_fraction, obstacle_visibility,
-        person_occlusion, visibility: as in :class:`CameraView`, (R, 4) or (R,).
     """
 
     start: np.ndarray
@@ -58,15 +57,6 @@ class BatchView:
     owner_rows: np.ndarray
     classes: np.ndarray
     ids: np.ndarray
-    boxes: np.ndarray
-    depth: np.ndarray
-    distance: np.ndarray
-    bearing: np.ndarray
-    in_view: np.ndarray
-    image_fraction: np.ndarray
-    obstacle_visibility: np.ndarray
-    person_occlusion: np.ndarray
-    visibility: np.ndarray
 
 
 def look_many(camera: Camera, snaps: Sequence[WorldSnapshot]) -> BatchView:

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
@@ -98,8 +97,14 @@ FP_PERSON_SHARE = 0.25
 """Share of false positives labelled person."""
 
 
-class PersonFields(Protocol):
-    """The per-person fields the appearance latent reads (a :class:`WorldSnapshot` has them)."""
+@dataclass(frozen=True)
+class PersonFields:
+    """The per-person fields the appearance latent reads, (P,) or (P, k) each.
+
+    They mean what the :class:`WorldSnapshot` fields of the same names mean; a snapshot has them
+    all, so either one goes to :meth:`VisualTokenSensor.person_latents`. The batched sensor
+    concatenates its lobbies' into one of these.
+    """
 
     appearance: np.ndarray
     genders: np.ndarray
@@ -467,7 +472,7 @@ class VisualTokenSensor:
         f += sigma[:, None] * q[:, LATENT_DIM + HIDDEN_DIM:]
         return f
 
-    def person_latents(self, people: PersonFields, bearing: np.ndarray,
+    def person_latents(self, people: PersonFields | WorldSnapshot, bearing: np.ndarray,
                        has_tie: np.ndarray) -> np.ndarray:
         """(P, LATENT_DIM) float32 latents of persons.
 

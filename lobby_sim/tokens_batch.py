@@ -14,37 +14,20 @@ arrays of a few tens of rows; ``lobby-sim bench sensor`` measures both paths.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
 from lobby_sim.camera_batch import BatchView, look_many
 from lobby_sim.snapshot import CLASS_PERSON, CLASS_TIE, WorldSnapshot
-from lobby_sim.tokens import LATENT_DIM, TokenFrame, VisualTokenSensor
+from lobby_sim.tokens import LATENT_DIM, PersonFields, TokenFrame, VisualTokenSensor
 
 
-@dataclass(frozen=True)
-class _People:
-    """Every lobby's persons' fields concatenated (a :class:`lobby_sim.tokens.PersonFields`)."""
-
-    appearance: np.ndarray
-    genders: np.ndarray
-    age_groups: np.ndarray
-    heights: np.ndarray
-    body_yaw: np.ndarray
-    head_yaw: np.ndarray
-    phone_raised: np.ndarray
-    waving: np.ndarray
-    velocities: np.ndarray
-    talking: np.ndarray
-    sitting: np.ndarray
-
-    @staticmethod
-    def of(snaps: Sequence[WorldSnapshot]) -> _People:
-        """The persons of ``snaps``, lobby by lobby."""
-        return _People(**{name: np.concatenate([getattr(s, name) for s in snaps])
-                          for name in _People.__dataclass_fields__})
+def _people(snaps: Sequence[WorldSnapshot]) -> PersonFields:
+    """Every lobby's persons' fields, concatenated lobby by lobby."""
+    return PersonFields(**{f.name: np.concatenate([getattr(s, f.name) for s in snaps])
+                           for f in dataclasses.fields(PersonFields)})
 
 
 def observe_many(sensor: VisualTokenSensor, snaps: Sequence[WorldSnapshot],
@@ -141,7 +124,7 @@ def _latents(sensor: VisualTokenSensor, snaps: Sequence[WorldSnapshot], view: Ba
     if rows.size == 0:
         return zt
     person_rows = np.flatnonzero(view.is_person)
-    people = _People.of(snaps)
+    people = _people(snaps)
     person_index = np.zeros(view.lobby.size, np.int64)
     person_index[person_rows] = np.arange(person_rows.size)
     person = view.is_person[rows]
