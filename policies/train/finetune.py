@@ -196,7 +196,11 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
 
     from policies.train.online_validation import BEST_FILE, VALIDATION_SEED, OnlineValidation
     from policies.train.ppo_callbacks import BCAnchor, KLAnchor, PhaseThreads, RolloutMix
-    from policies.train.ppo_policy import IndexedRolloutBuffer, TFVTActorCriticPolicy
+    from policies.train.ppo_policy import (
+        IndexedRolloutBuffer,
+        TFVTActorCriticPolicy,
+        attach_encoder,
+    )
 
     if tensorboard:
         _check_tensorboard()
@@ -248,6 +252,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     # SB3 saves the policy kwargs the model was made with: without the checkpoint's path, so
     # that policy.zip and the checkpoints load wherever the run (or bc_init.pt) has gone.
     model.policy_kwargs.update(model.policy.portable_kwargs())
+    attach_encoder(model)  # a fixed transformer: the update reuses the rollout's encodings
     # SB3's CSV as before; TensorBoard's event files in their own folder (what --logdir takes).
     # A resumed run continues progress.csv (SB3's writer would start it afresh).
     formats = [ContinuedCSV(out / "progress.csv", model.num_timesteps if latest else 0)]

@@ -20,12 +20,13 @@ few hundred greetings per run, PPO can tell that photo_pose pays for a photo-tak
 
 A small MLP on o, behind a stop-gradient, is the critic. With ``trainable="heads"`` only the
 trigger, target and action heads learn; the transformer's encoding of each rollout row is then
-computed once per PPO update (:class:`IndexedRolloutBuffer`). A behaviour-cloning checkpoint
-loads unchanged; given the categories of its action library (``groups``), the deterministic
-action is then exactly ``decide(..., mode="trigger_only", threshold=H, target_threshold=0.5,
-greedy=True, groups=groups)`` of the BC model. A saved PPO model holds all it needs (the TFVT's
-config and the categories in its parameters, weights and action table in its state dict):
-:meth:`TFVTActorCriticPolicy.portable_kwargs`.
+the one computed while collecting it (:class:`IndexedRolloutBuffer` keeps it, once
+:func:`attach_encoder` has linked the buffer to the policy), or else once per PPO update.
+A behaviour-cloning checkpoint loads unchanged; given the categories of its action library
+(``groups``), the deterministic action is then exactly ``decide(..., mode="trigger_only",
+threshold=H, target_threshold=0.5, greedy=True, groups=groups)`` of the BC model. A saved
+PPO model holds all it needs (the TFVT's config and the categories in its parameters, weights
+and action table in its state dict): :meth:`TFVTActorCriticPolicy.portable_kwargs`.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from stable_baselines3.common.buffers import DictRolloutBuffer
 from stable_baselines3.common.distributions import Distribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.type_aliases import DictRolloutBufferSamples
 from torch import Tensor, nn
 
 from policies.model.action_groups import (
@@ -228,25 +230,92 @@ def _logit(p: float) -> float:
 SAMPLE_KEY = "_sample"
 """Observation key of :class:`IndexedRolloutBuffer` samples: (B, 2) int64 (rollout, row)."""
 
+ENCODING_KEYS = ("_enc_pooled", "_enc_slot_outputs", "_enc_slot_valid", "_enc_target_mask")
+"""Observation keys of :class:`IndexedRolloutBuffer` samples that carry the rows' encodings
+(the first four :class:`SceneEncoding` fields), when it kept them while collecting."""
+
 
 class IndexedRolloutBuffer(DictRolloutBuffer):
     """SB3's Dict rollout buffer whose minibatches also say which rollout and row they hold.
 
     With ``trainable="heads"`` or ``"actions"`` the transformer is fixed during PPO's update,
-    so its encoding of a rollout row is the same in every epoch:
-    :class:`TFVTActorCriticPolicy` computes it once per row (first epoch) and reuses it (the
-    other epochs), instead of re-running the transformer ``n_epochs`` times.
+    so its encoding of a rollout row is the same in every epoch, and the same as when the row
+    was collected (TFVT runs without dropout). Linked to the policy (:func:`attach_encoder`),
+    the buffer keeps each step's encodings from the policy's collection forward and hands them
+    out in the minibatches (:data:`ENCODING_KEYS`); the update then runs the heads only, and
+    the observations (400 KB a row) are neither flattened nor copied into minibatches. Without
+    the link, or if a step's encodings are missing, :class:`TFVTActorCriticPolicy` computes
+    each row's encoding once per update (first epoch) and reuses it in the other epochs.
+
+    Attributes:
+        encoder: the policy whose collection encodings to keep, or None (the default).
     """
+
+    encoder: TFVTActorCriticPolicy | None = None
 
     def reset(self) -> None:  # noqa: D102
         super().reset()
         self.generation = getattr(self, "generation", -1) + 1
+        self._encodings: list[tuple[Tensor, ...] | None] = [None] * self.buffer_size
+        self._flat_encodings: tuple[Tensor, ...] | None = None
+
+    def add(self, obs: dict[str, np.ndarray], *args: Any, **kwargs: Any) -> None:  # noqa: D102
+        if self.encoder is not None:
+            self._encodings[self.pos] = self.encoder.take_encoding(obs)
+        super().add(obs, *args, **kwargs)
+
+    def _encoded(self) -> bool:
+        """Whether every step of the rollout has its encodings."""
+        return all(e is not None for e in self._encodings)
+
+    def get(self, batch_size: int | None = None):  # noqa: D102
+        if not self._encoded():
+            yield from super().get(batch_size)
+            return
+        assert self.full, ""
+        n = self.buffer_size * self.n_envs
+        indices = np.random.permutation(n)  # the draw SB3's get makes
+        if not self.generator_ready:
+            for name in ("actions", "values", "log_probs", "advantages", "returns"):
+                self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
+            # (steps, envs, ...) -> (envs x steps, ...), the order swap_and_flatten gives.
+            self._flat_encodings = tuple(
+                torch.stack([e[k] for e in self._encodings]).transpose(0, 1).reshape(
+                    n, *self._encodings[0][k].shape[1:])
+                for k in range(len(ENCODING_KEYS)))
+            self.generator_ready = True
+        size = n if batch_size is None else batch_size
+        for start in range(0, n, size):
+            yield self._get_samples(indices[start:start + size])
 
     def _get_samples(self, batch_inds: np.ndarray, env=None):  # noqa: D102
-        samples = super()._get_samples(batch_inds, env)
+        if self._flat_encodings is not None:
+            pick = torch.as_tensor(batch_inds)
+            samples = DictRolloutBufferSamples(
+                observations={k: t[pick] for k, t in zip(ENCODING_KEYS, self._flat_encodings)},
+                actions=self.to_torch(self.actions[batch_inds].astype(np.float32, copy=False)),
+                old_values=self.to_torch(self.values[batch_inds].flatten()),
+                old_log_prob=self.to_torch(self.log_probs[batch_inds].flatten()),
+                advantages=self.to_torch(self.advantages[batch_inds].flatten()),
+                returns=self.to_torch(self.returns[batch_inds].flatten()))
+        else:
+            samples = super()._get_samples(batch_inds, env)
         rows = np.stack([np.full(len(batch_inds), self.generation), batch_inds], 1)
         samples.observations[SAMPLE_KEY] = torch.as_tensor(rows, dtype=torch.long)
         return samples
+
+
+def attach_encoder(model) -> None:
+    """Let ``model``'s rollout buffer keep its policy's collection encodings.
+
+    For an SB3 PPO model of a :class:`TFVTActorCriticPolicy` whose transformer is fixed
+    (``trainable`` heads or actions) and an :class:`IndexedRolloutBuffer`; otherwise nothing
+    changes. Call it after making or loading the model (the link is not saved).
+    """
+    buf, policy = model.rollout_buffer, model.policy
+    if (isinstance(buf, IndexedRolloutBuffer) and isinstance(policy, TFVTActorCriticPolicy)
+            and TRAINABLE[policy.trainable] is not None):
+        buf.encoder = policy
 
 
 class PassThrough(BaseFeaturesExtractor):
@@ -420,6 +489,8 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
 
     def _encode(self, obs: dict[str, Tensor]) -> SceneEncoding:
         """TFVT's encoding of ``obs``; reused per rollout row when the transformer is frozen."""
+        if ENCODING_KEYS[0] in obs:  # kept by the rollout buffer while collecting
+            return SceneEncoding(*(obs[k] for k in ENCODING_KEYS))
         if TRAINABLE[self.trainable] is None:
             return self.tfvt.encode(self._obs(obs), trim=self.trim)
         if SAMPLE_KEY not in obs:
@@ -441,8 +512,9 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
         parts = zip(*(self._cache[i] for i in index))
         return SceneEncoding(*(torch.stack(p) for p in parts))
 
-    def _run(self, obs: dict[str, Tensor]) -> tuple[TFVTDistribution, Tensor]:
-        out = self.tfvt.heads(self._encode(obs))
+    def _run(self, obs: dict[str, Tensor], enc: SceneEncoding | None = None
+             ) -> tuple[TFVTDistribution, Tensor]:
+        out = self.tfvt.heads(self._encode(obs) if enc is None else enc)
         dist = TFVTDistribution(out, self.trigger_threshold, self.trigger_temperature,
                                 self.groups, self.action_sampling)
         return dist, self.value_head(out.pooled.detach())
@@ -469,9 +541,25 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
         return kl_divergence(TFVTDistribution(out, *args), TFVTDistribution(ref, *args))
 
     def forward(self, obs, deterministic: bool = False):  # noqa: D102
-        dist, values = self._run(obs)
+        # SB3 calls forward() only to collect a step, then hands the same arrays to the
+        # rollout buffer's add(): keep the encoding for it (take_encoding).
+        enc = self._encode(obs)
+        if TRAINABLE[self.trainable] is not None and SAMPLE_KEY not in obs:
+            self._collected = (obs["features"].data_ptr(), tuple(t.detach() for t in enc[:4]))
+        dist, values = self._run(obs, enc)
         actions = dist.get_actions(deterministic=deterministic)
         return actions, values, dist.log_prob(actions)
+
+    def take_encoding(self, obs: dict[str, np.ndarray]) -> tuple[Tensor, ...] | None:
+        """The encoding the last :meth:`forward` computed, if it was of ``obs``, else None.
+
+        "Of ``obs``": of the same arrays (SB3's tensors share their memory). Each encoding is
+        handed out once.
+        """
+        kept, self._collected = getattr(self, "_collected", None), None
+        if kept is None or kept[0] != np.asarray(obs["features"]).ctypes.data:
+            return None
+        return kept[1]
 
     def evaluate_actions(self, obs, actions):  # noqa: D102
         dist, values = self._run(obs)

@@ -43,7 +43,11 @@ def run_config(vec, bc_path: Path, steps: int, n_steps: int, trainable: str,
     from lobby_sim.actions import default_library
     from policies.model.action_groups import action_groups
     from policies.train.ppo_callbacks import PhaseThreads
-    from policies.train.ppo_policy import IndexedRolloutBuffer, TFVTActorCriticPolicy
+    from policies.train.ppo_policy import (
+        IndexedRolloutBuffer,
+        TFVTActorCriticPolicy,
+        attach_encoder,
+    )
 
     # As `lobby-sim finetune`: category sampling needs the library's categories (the bench's
     # model is built on the shipped library).
@@ -52,6 +56,7 @@ def run_config(vec, bc_path: Path, steps: int, n_steps: int, trainable: str,
                 policy_kwargs={"bc_checkpoint": str(bc_path), "trainable": trainable,
                                "action_sampling": action_sampling,
                                "groups": action_groups(default_library())})
+    attach_encoder(model)  # as `lobby-sim finetune`
 
     # Time the policy's forward alone, at the collection batch size (1 thread, as collection).
     torch.set_num_threads(1)

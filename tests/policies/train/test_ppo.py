@@ -208,6 +208,69 @@ def test_heads_only_policy_keeps_the_transformer_and_critic_off_the_trunk(checkp
     env.close()
 
 
+def _heads_ppo(path, env, attach: bool):
+    from stable_baselines3 import PPO
+
+    from policies.train.ppo_policy import IndexedRolloutBuffer, TFVTActorCriticPolicy, \
+        attach_encoder
+
+    model = PPO(TFVTActorCriticPolicy, env, n_steps=32, batch_size=16, n_epochs=2, seed=0,
+                learning_rate=1e-3, device="cpu", rollout_buffer_class=IndexedRolloutBuffer,
+                policy_kwargs={"bc_checkpoint": str(path), "trainable": "heads",
+                               "action_sampling": "category", "trigger_threshold": 0.45,
+                               "groups": GROUPS})
+    if attach:
+        attach_encoder(model)
+    return model
+
+
+def test_heads_only_update_reuses_the_encodings_collected_with_the_rollout(checkpoint):
+    from policies.train.ppo_policy import ENCODING_KEYS, SAMPLE_KEY
+
+    path, _ = checkpoint
+    models = {}
+    for attach in (True, False):  # each made (seeded) and run in turn
+        models[attach] = _heads_ppo(path, make_env(2), attach)
+        models[attach].learn(64)
+    kept, fresh = models[True], models[False]
+    assert kept.rollout_buffer.encoder is kept.policy and fresh.rollout_buffer.encoder is None
+    buf = kept.rollout_buffer
+    assert buf._encoded()
+    # The minibatches carry the rows' encodings instead of their observations, and the policy
+    # scores them as it scores the observations themselves.
+    batch = next(buf.get(16))
+    assert set(batch.observations) == {*ENCODING_KEYS, SAMPLE_KEY}
+    steps = buf.buffer_size
+    rows = batch.observations[SAMPLE_KEY][:, 1].numpy()
+    raw = {k: torch.as_tensor(v[rows % steps, rows // steps])  # (steps, envs) layout kept
+           for k, v in buf.observations.items()}
+    with torch.no_grad():
+        for a, b in zip(kept.policy.evaluate_actions(raw, batch.actions),
+                        kept.policy.evaluate_actions(batch.observations, batch.actions)):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    # The same algorithm: the same rollouts and updates as encoding each row in the update.
+    for (name, a), (_, b) in zip(kept.policy.state_dict().items(),
+                                 fresh.policy.state_dict().items()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
+    np.testing.assert_array_equal(kept.rollout_buffer.actions, fresh.rollout_buffer.actions)
+
+
+def test_only_a_fixed_transformer_links_the_buffer_to_the_policy(checkpoint):
+    from stable_baselines3 import PPO
+
+    from policies.train.ppo_policy import IndexedRolloutBuffer, TFVTActorCriticPolicy, \
+        attach_encoder
+
+    path, _ = checkpoint
+    model = PPO(TFVTActorCriticPolicy, make_env(1), n_steps=16, batch_size=16, seed=0,
+                device="cpu", rollout_buffer_class=IndexedRolloutBuffer,
+                policy_kwargs={"bc_checkpoint": str(path), "trainable": "all"})
+    attach_encoder(model)
+    assert model.rollout_buffer.encoder is None
+    model.learn(16)  # every weight learns: the update encodes the observations itself
+    assert not model.rollout_buffer._encoded()
+
+
 def test_bc_anchor_batches_hold_the_positive_share():
     from policies.train.ppo_callbacks import balanced_pick
 
