@@ -254,7 +254,13 @@ class IndexedRolloutBuffer(DictRolloutBuffer):
     encoder: TFVTActorCriticPolicy | None = None
 
     def reset(self) -> None:  # noqa: D102
+        old = getattr(self, "observations", None)
         super().reset()
+        if old:
+            # The last rollout's arrays again (each row is written before it is read): fresh
+            # ones (400 KB a row) would take their page faults again in every rollout.
+            for k, a in old.items():
+                self.observations[k] = a.reshape(self.observations[k].shape)
         self.generation = getattr(self, "generation", -1) + 1
         self._encodings: list[tuple[Tensor, ...] | None] = [None] * self.buffer_size
         self._flat_encodings: tuple[Tensor, ...] | None = None
@@ -262,7 +268,15 @@ class IndexedRolloutBuffer(DictRolloutBuffer):
     def add(self, obs: dict[str, np.ndarray], *args: Any, **kwargs: Any) -> None:  # noqa: D102
         if self.encoder is not None:
             self._encodings[self.pos] = self.encoder.take_encoding(obs)
-        super().add(obs, *args, **kwargs)
+        # SB3's add copies each observation twice (np.array of it, then into the buffer); here
+        # it goes straight into the buffer, and SB3's add stores the rest.
+        kept, self.observations = self.observations, {}
+        try:
+            super().add(obs, *args, **kwargs)
+        finally:
+            self.observations = kept
+        for k, a in kept.items():
+            a[self.pos - 1] = obs[k]
 
     def _encoded(self) -> bool:
         """Whether every step of the rollout has its encodings."""
