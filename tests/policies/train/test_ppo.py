@@ -211,8 +211,11 @@ def test_heads_only_policy_keeps_the_transformer_and_critic_off_the_trunk(checkp
 def _heads_ppo(path, env, attach: bool):
     from stable_baselines3 import PPO
 
-    from policies.train.ppo_policy import IndexedRolloutBuffer, TFVTActorCriticPolicy, \
-        attach_encoder
+    from policies.train.ppo_policy import (
+        IndexedRolloutBuffer,
+        TFVTActorCriticPolicy,
+        attach_encoder,
+    )
 
     model = PPO(TFVTActorCriticPolicy, env, n_steps=32, batch_size=16, n_epochs=2, seed=0,
                 learning_rate=1e-3, device="cpu", rollout_buffer_class=IndexedRolloutBuffer,
@@ -258,8 +261,11 @@ def test_heads_only_update_reuses_the_encodings_collected_with_the_rollout(check
 def test_only_a_fixed_transformer_links_the_buffer_to_the_policy(checkpoint):
     from stable_baselines3 import PPO
 
-    from policies.train.ppo_policy import IndexedRolloutBuffer, TFVTActorCriticPolicy, \
-        attach_encoder
+    from policies.train.ppo_policy import (
+        IndexedRolloutBuffer,
+        TFVTActorCriticPolicy,
+        attach_encoder,
+    )
 
     path, _ = checkpoint
     model = PPO(TFVTActorCriticPolicy, make_env(1), n_steps=16, batch_size=16, seed=0,
