@@ -446,8 +446,10 @@ def generate(out: str | os.PathLike[str], scenario: str, episodes: int, seed: in
             done[s] = meta
     todo = [s for s in seeds if s not in done]
     t0 = time.perf_counter()
+    # A local Ray cluster starts (and tells its CPUs) on first use: count this machine's.
+    parallel = executor.workers or os.cpu_count() or 1
     jobs = [(chunk, policy, env_kwargs, video, features)
-            for chunk in _chunks(todo, lobbies, executor.workers)]
+            for chunk in _chunks(todo, lobbies, parallel)]
     if callable(policy) and executor.name == "processes" and executor.workers > 1:
         raise ValueError("workers: a callable policy runs in this process or on Ray only "
                          "(workers=1, or ray)")
