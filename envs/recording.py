@@ -37,7 +37,7 @@ def stored_feature_dim(cfg, features: str) -> int:
     return cfg.sensor.feature_dim if features == "tokens" else PRIVILEGED_DIM
 
 
-def check_recording(policy: str | Callable, features: str) -> None:
+def _check_recording(policy: str | Callable, features: str) -> None:
     """One-line ``ValueError`` for an unknown policy name or feature kind."""
     if not callable(policy) and policy not in POLICIES:
         raise ValueError(f"policy: expected 'expert', 'random' or a callable, got {policy!r}")
@@ -63,7 +63,7 @@ class EpisodeRecorder:
 
     def __init__(self, env, seed: int, policy: str | Callable, video: bool, features: str,
                  memory: bool):
-        check_recording(policy, features)
+        _check_recording(policy, features)
         self.policy = policy
         self.features = features
         self.memory = memory
@@ -164,9 +164,8 @@ def record_episode(env, seed: int, policy: str | Callable = "expert", video: boo
             state instead, :func:`lobby_sim.privileged.privileged_features`); the episode is
             the same either way (the state is read, no random number drawn).
     """
-    check_recording(policy, features)
+    rec = EpisodeRecorder(env, seed, policy, video, features, memory=env.self_memory)
     obs, info = env.reset(seed=seed)
-    rec = EpisodeRecorder(env, seed, policy, video, features, memory="addressed" in obs)
     trunc = False
     while True:
         act = rec.frame(env, obs, info)
@@ -193,14 +192,12 @@ def record_episodes(vec, seeds: Sequence[int], policy: str | Callable = "expert"
         The shard arrays of each seed, in ``seeds``' order: identical to
         ``record_episode(env, seed, ...)`` for each.
     """
-    check_recording(policy, features)
     if len(seeds) != vec.num_envs:
         raise ValueError(f"seeds: expected one per lobby ({vec.num_envs}), got {len(seeds)}")
+    recs = [EpisodeRecorder(env, s, policy, video, features, env.self_memory)
+            for env, s in zip(vec.envs, seeds)]
     infos = vec.reset_lobbies(list(seeds))
     obs = vec._obs  # written in place by every reset and step
-    memory = "addressed" in obs
-    recs = [EpisodeRecorder(env, s, policy, video, features, memory)
-            for env, s in zip(vec.envs, seeds)]
     n = len(seeds)
     live = np.ones(n, bool)
     trunc = np.zeros(n, bool)

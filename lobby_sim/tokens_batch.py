@@ -102,8 +102,9 @@ def observe_many(sensor: VisualTokenSensor, snaps: Sequence[WorldSnapshot],
     sigma = sensor._sigma(true, view.distance[rows], vis[rows])
     q = np.empty((order.size, sensor.noise_dim), np.float32)
     first = np.cumsum(m) - m
-    segments = tuple((int(first[k]), int(first[k] + m[k])) for k in range(b) if m[k])
-    for k, (a, e) in zip((k for k in range(b) if m[k]), segments):
+    kept = [k for k in range(b) if m[k]]  # a lobby with nothing kept draws no feature noise
+    segments = tuple((int(first[k]), int(first[k] + m[k])) for k in kept)
+    for k, (a, e) in zip(kept, segments):
         rngs[k].random(out=q[a:e], dtype=np.float32)
     f = sensor._backbone(zt, true, cls, sigma, q, segments)
     return _frames(sensor, b, s_lobby, slot, true, f, lo[order], hi[order], cls,
