@@ -39,9 +39,7 @@ def loss_counts(output: TFVTOutput, labels: Mapping[str, Tensor]) -> Tensor:
     Summed over the parts of a batch, they are the ``totals`` of :func:`tfvt_loss`.
     """
     y = labels["trigger"].to(output.trigger_logit.device, torch.float32).reshape(-1)
-    pairs = (output.target_mask.to(torch.float32) * y[:, None]).sum()
-    return torch.stack([torch.tensor(float(y.numel())), y.sum().detach().cpu(),
-                        pairs.detach().cpu()])
+    return _counts(y, output.target_mask)
 
 
 def label_counts(batch: Mapping[str, Tensor]) -> Tensor:
@@ -53,9 +51,19 @@ def label_counts(batch: Mapping[str, Tensor]) -> Tensor:
     """
     y = batch["trigger"].to(torch.float32).reshape(-1)
     mask = batch["mask"] if batch["mask"].dtype == torch.bool else batch["mask"] != 0
-    persons = latest_person_slots(mask, batch["classes"])
+    return _counts(y, latest_person_slots(mask, batch["classes"]))
+
+
+def _counts(y: Tensor, persons: Tensor) -> Tensor:
+    """(3,) samples, positives and labelled person slots.
+
+    Args:
+        y: (B,) float trigger labels.
+        persons: (B, M) bool person slots of the latest frame.
+    """
     pairs = (persons.to(torch.float32) * y[:, None]).sum()
-    return torch.stack([torch.tensor(float(y.numel())), y.sum().cpu(), pairs.cpu()])
+    return torch.stack([torch.tensor(float(y.numel())), y.sum().detach().cpu(),
+                        pairs.detach().cpu()])
 
 
 def tfvt_loss(output: TFVTOutput, labels: Mapping[str, Tensor], trigger_weight: float = 5.0,
