@@ -48,6 +48,8 @@ class BatchView(RowMeasures):
             owner's, -1 where the owner is absent).
         classes: (R,) true class (persons ``CLASS_PERSON``, objects their ``obj_class``).
         ids: (R,) the ``ped_ids`` of the row's person (for objects the owner's; -1 if absent).
+        person_index: (R,) of a person row, its index among every lobby's persons (their
+            snapshot fields concatenated lobby by lobby); meaningless for object rows.
     """
 
     start: np.ndarray
@@ -57,6 +59,7 @@ class BatchView(RowMeasures):
     owner_rows: np.ndarray
     classes: np.ndarray
     ids: np.ndarray
+    person_index: np.ndarray
 
 
 def look_many(camera: Camera, snaps: Sequence[WorldSnapshot]) -> BatchView:
@@ -79,7 +82,7 @@ def look_many(camera: Camera, snaps: Sequence[WorldSnapshot]) -> BatchView:
     lobby = np.repeat(np.arange(b), p + o)
     is_person = (np.arange(n) - start[lobby]) < p[lobby]
     is_object = ~is_person
-    person_rows = np.flatnonzero(is_person)
+    person_index = np.cumsum(is_person) - 1
 
     heights = _concat([s.heights for s in snaps], np.float64)
     top, pw = person_extent(heights, _concat([s.sitting for s in snaps], bool))
@@ -128,13 +131,12 @@ def look_many(camera: Camera, snaps: Sequence[WorldSnapshot]) -> BatchView:
         # Objects of absent owners and phones that are down (pocket, bag) are not seen.
         seen = obj_rows >= 0
         is_phone = obj_class == CLASS_PHONE
-        if is_phone.any():
-            rows = np.maximum(obj_rows, 0)
-            person_of = np.zeros(n, np.int64)
-            person_of[person_rows] = np.arange(person_rows.size)
+        if is_phone.any() and heights.size:
+            # Absent owners (-1) read some person's fields; their objects are unseen anyway.
+            owner = np.maximum(person_index[np.maximum(obj_rows, 0)], 0)
             raised = _concat([s.phone_raised for s in snaps], bool)
-            waist = WAIST_HEIGHT_SHARE * heights[person_of[rows]]
-            up = raised[person_of[rows]] & (obj_z > waist)
+            waist = WAIST_HEIGHT_SHARE * heights[owner]
+            up = raised[owner] & (obj_z > waist)
             seen &= ~is_phone | up
         in_view[is_object] &= seen
 
@@ -151,7 +153,8 @@ def look_many(camera: Camera, snaps: Sequence[WorldSnapshot]) -> BatchView:
     vis = np.where(in_view, frac * obst * (1.0 - occ), 0.0)
     return BatchView(
         start=start, num_persons=p, lobby=lobby, is_person=is_person, owner_rows=owner_rows,
-        classes=classes, ids=ids, boxes=boxes, depth=depth, distance=dist, bearing=bearing,
+        classes=classes, ids=ids, person_index=person_index, boxes=boxes, depth=depth,
+        distance=dist, bearing=bearing,
         in_view=in_view, image_fraction=frac, obstacle_visibility=obst, person_occlusion=occ,
         visibility=vis,
     )

@@ -126,8 +126,7 @@ def _latents(sensor: VisualTokenSensor, snaps: Sequence[WorldSnapshot], view: Ba
         return zt
     person_rows = np.flatnonzero(view.is_person)
     people = _people(snaps)
-    person_index = np.zeros(view.lobby.size, np.int64)
-    person_index[person_rows] = np.arange(person_rows.size)
+    person_index = view.person_index
     person = view.is_person[rows]
     if person.any():
         tie_owners = view.owner_rows[~view.is_person & (view.classes == CLASS_TIE)]
