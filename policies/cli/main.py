@@ -351,6 +351,9 @@ def cmd_finetune(args: argparse.Namespace) -> int:
         if getattr(args, name) < 1:
             raise CliError(f"--{name.replace('_', '-')}: expected at least 1, "
                            f"got {getattr(args, name)}")
+    if args.keep_checkpoints < 0:
+        raise CliError(f"--keep-checkpoints: expected a number >= 0 (0: keep all), "
+                       f"got {args.keep_checkpoints}")
     m = finetune(args.run, args.scenario, args.steps, args.envs, args.out, seed=args.seed,
                  overrides=_overrides(args.set), bc_coef=args.bc_coef, n_steps=args.n_steps,
                  lr=args.lr, resume=args.resume, trigger_temperature=args.temperature,
@@ -359,7 +362,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
                  command=_command_line(args), ray=args.ray, envs_per_actor=args.envs_per_actor,
                  tensorboard=args.tensorboard, vec_env=args.vec_env,
                  val_every=args.val_every, val_episodes=args.val_episodes,
-                 kl_coef=args.kl_coef, kl_target=args.kl_target)
+                 kl_coef=args.kl_coef, kl_target=args.kl_target,
+                 keep_checkpoints=args.keep_checkpoints)
     print(f"{args.out}: {m['steps']} steps in {m['wall_seconds']:.0f} s "
           f"({m['steps_per_second']:.1f} steps/s)")
     return 0
@@ -665,6 +669,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-episodes", type=int, default=32,
                    help="validation episodes per scoring, stepped together (an episode's reward "
                         "varies by ~1.5: 32 episodes give about ±0.5 at 95%%, 8 about ±1.0)")
+    p.add_argument("--keep-checkpoints", type=int, default=2, metavar="N",
+                   help="checkpoints (one per 2048 env-steps) kept in OUT/checkpoints, the "
+                        "newest; each is ~19 MB for the cpu preset (0: keep all)")
 
     p = _command(sub, "evaluate-online", cmd_evaluate_online,
                  "simulated user study of policies")

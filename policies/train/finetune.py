@@ -30,12 +30,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+from stable_baselines3.common.callbacks import CallbackList
 
 from lobby_sim.atomic_write import atomic_path, save_json
 from policies.model.action_groups import action_groups
 from policies.model.tfvt import TFVT
-from policies.train.ppo_callbacks import TqdmCallback
+from policies.train.ppo_callbacks import RollingCheckpoint, TqdmCallback, checkpoints
 from policies.train.pretrained import resolve_run
 from policies.train.progress_csv import ContinuedCSV
 from policies.train.run_dir import (
@@ -49,7 +49,7 @@ from policies.train.validation import operating_threshold
 
 
 def _latest_checkpoint(folder: Path) -> Path | None:
-    zips = sorted(folder.glob("ppo_*_steps.zip"), key=lambda p: int(p.stem.split("_")[-2]))
+    zips = checkpoints(folder)
     return zips[-1] if zips else None
 
 
@@ -158,7 +158,8 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
              out: str | os.PathLike[str], seed: int = 0, overrides: dict | None = None,
              bc_coef: float = 0.5, n_steps: int = 256, batch_size: int = 64, n_epochs: int = 4,
              lr: float = 1e-4, ent_coef: float = 0.0, clip_range: float = 0.1,
-             checkpoint_every: int = 2048, resume: bool = False, progress: bool = True,
+             checkpoint_every: int = 2048, keep_checkpoints: int = 2, resume: bool = False,
+             progress: bool = True,
              command: str = "", trigger_temperature: float = 0.5,
              action_sampling: str = "category", trainable: str = "heads", gamma: float = 0.98,
              gae_lambda: float = 0.9, overwrite: bool = False, ray: str | None = None,
@@ -186,6 +187,9 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     model and ``tfvt_last.pt`` the last one's. Every rollout logs its trigger rate and category
     mix (:class:`policies.train.ppo_callbacks.RolloutMix`).
 
+    A checkpoint is saved every ``checkpoint_every`` env-steps; the newest
+    ``keep_checkpoints`` stay (0: all; :class:`policies.train.ppo_callbacks.RollingCheckpoint`).
+
     ``kl_coef`` > 0 adds a KL penalty to the BC start after each rollout, beside (or, with
     ``bc_coef=0``, instead of) the BC term; ``kl_target`` (nats) adapts its coefficient
     (:class:`policies.train.ppo_callbacks.KLAnchor`).
@@ -211,6 +215,9 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     check_complete(bc_run)
     if steps < 1 or n_envs < 1:
         raise ValueError(f"--steps and --envs: expected positive numbers, got {steps}, {n_envs}")
+    if keep_checkpoints < 0:
+        raise ValueError(f"--keep-checkpoints: expected >= 0 (0: keep all), got "
+                         f"{keep_checkpoints}")
     if val_every < 0 or val_episodes < 1:
         raise ValueError(f"--val-every and --val-episodes: expected >= 0 and >= 1, got "
                          f"{val_every}, {val_episodes}")
@@ -266,7 +273,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
             "self_memory": init_config.use_self_memory})
     callbacks = CallbackList([
         PhaseThreads(),  # first: the BC term's steps at rollout end get the update's threads
-        CheckpointCallback(max(checkpoint_every // n_envs, 1), str(ckpt_dir), name_prefix="ppo"),
+        RollingCheckpoint(checkpoint_every, ckpt_dir, keep_checkpoints),
         BCAnchor(bc_coef, library),
         kl_anchor,
         RolloutMix(library),

@@ -1,4 +1,4 @@
-"""PPO fine-tuning callbacks: threads per phase, BC and KL anchors, rollout mix, progress bar.
+"""PPO fine-tuning callbacks: threads, BC and KL anchors, rollout mix, checkpoints, progress bar.
 
 The rollout mix is what the rollouts' actions were (trigger rate, category shares).
 """
@@ -14,7 +14,7 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
 from lobby_sim.actions import CATEGORIES, ActionLibrary
-from lobby_sim.atomic_write import save_json
+from lobby_sim.atomic_write import atomic_path, save_json
 from policies.model.losses import tfvt_loss
 from policies.train.ppo_policy import TFVTActorCriticPolicy
 
@@ -250,6 +250,55 @@ class RolloutMix(BaseCallback):
         for name, count in zip(CATEGORIES, cats):
             self.logger.record(f"rollout/category_{name}",
                                count / chosen.size if chosen.size else 0.0)
+
+
+CHECKPOINT_PATTERN = "ppo_{steps}_steps.zip"
+"""A checkpoint's name in the run's ``checkpoints/`` folder (SB3's ``CheckpointCallback``'s)."""
+
+
+def checkpoint_steps(path: Path) -> int:
+    """The env-steps in a checkpoint's name (``ppo_2048_steps.zip`` -> 2048)."""
+    return int(path.stem.split("_")[-2])
+
+
+def checkpoints(folder: Path) -> list[Path]:
+    """The checkpoints in ``folder``, oldest first.
+
+    Temporary names of unfinished saves are left out: they start with a dot.
+    """
+    return sorted(folder.glob(CHECKPOINT_PATTERN.format(steps="*")), key=checkpoint_steps)
+
+
+class RollingCheckpoint(BaseCallback):
+    """Saves the model every ``every`` env-steps and keeps only the newest ``keep`` saves.
+
+    SB3's ``CheckpointCallback`` keeps every save: a 10^6-step run checkpointed every 2048
+    steps would leave ~490 files of ~19 MB. Each save here is written under a temporary name
+    and renamed (a crash never leaves a truncated newest checkpoint for ``--resume``), then
+    the older ones beyond ``keep`` are deleted. The names are SB3's, so runs made before
+    still resume.
+
+    Args:
+        every: env-steps between saves (rounded to whole vector steps of ``n_envs``).
+        folder: the run's ``checkpoints/`` folder.
+        keep: how many of the newest checkpoints stay (0: all).
+    """
+
+    def __init__(self, every: int, folder: str | os.PathLike[str], keep: int = 2):
+        super().__init__()
+        if keep < 0:
+            raise ValueError(f"keep: expected >= 0 checkpoints (0: all), got {keep}")
+        self.every, self.folder, self.keep = every, Path(folder), keep
+
+    def _on_step(self) -> bool:
+        if self.n_calls % max(self.every // self.training_env.num_envs, 1) == 0:
+            path = self.folder / CHECKPOINT_PATTERN.format(steps=self.num_timesteps)
+            with atomic_path(path) as tmp:
+                self.model.save(tmp)
+            if self.keep:
+                for old in checkpoints(self.folder)[:-self.keep]:
+                    old.unlink()
+        return True
 
 
 class TqdmCallback(BaseCallback):

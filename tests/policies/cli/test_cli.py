@@ -26,6 +26,8 @@ def test_simulate_prints_a_summary_table(capsys):
     (["simulate", "--scenario", "/nonexistent/lobby.yaml"], "/nonexistent/lobby.yaml"),
     (["train-bc", "--data", "/nonexistent", "--out", "/nonexistent/run"], "manifest.json"),
     (["evaluate-online", "--policy", "/nonexistent/run"], "/nonexistent/run"),
+    (["finetune", "--run", "R", "--steps", "8", "--out", "F", "--keep-checkpoints", "-1"],
+     "--keep-checkpoints"),
 ])
 def test_bad_input_exits_2_with_one_line(argv, needle, capsys):
     assert main(argv) == 2

@@ -318,8 +318,10 @@ def test_finetune_writes_a_run_and_resumes(tiny_bc_run, tmp_path):
 
     out = tmp_path / "ft"
     m = finetune(tiny_bc_run, "a_lobby", 64, 1, out, overrides=SMALL, n_steps=32, batch_size=32,
-                 checkpoint_every=32, progress=False)
+                 checkpoint_every=32, keep_checkpoints=1, progress=False)
     assert m["steps"] == 64 and m["ppo"]["trainable"] == "heads"
+    # Saved at 32 and 64 steps; only the newest stays, and no temporary file is left.
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["ppo_64_steps.zip"]
     assert m["ppo"]["action_sampling"] == "category"
     assert m["trigger_threshold"] == operating_threshold(tiny_bc_run, "a_lobby")
     assert m["action_library"]["sha256"] == default_library().sha256
@@ -335,6 +337,9 @@ def test_finetune_writes_a_run_and_resumes(tiny_bc_run, tmp_path):
     m2 = finetune(tiny_bc_run, "a_lobby", 96, 1, out, overrides=SMALL, n_steps=32, batch_size=32,
                   checkpoint_every=32, progress=False, resume=True)
     assert m2["steps"] == 96
+    # The default keeps the two newest.
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [
+        "ppo_64_steps.zip", "ppo_96_steps.zip"]
 
 
 def test_finetune_refuses_a_checkpoint_without_its_run(checkpoint, tmp_path):
