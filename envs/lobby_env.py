@@ -286,16 +286,25 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
     def _simulate(self, action: ActionArray) -> None:
         """The first half of :meth:`_advance`: start the action and advance the world 0.25 s.
 
-        The vector env runs this for every lobby, observes them all with one batched sensor
+        The vector env runs this for every lobby (its substeps for all lobbies at once,
+        :func:`lobby_sim.world.step_worlds`), observes them all with one batched sensor
         call (:func:`lobby_sim.tokens_batch.observe_many`, then :meth:`_take_frame` each), and
         finishes with :meth:`_outcome`; the same steps as :meth:`_advance`.
         """
+        self._start_step(action)
+        for _ in range(self._substeps):
+            self.world.step(self._dt)
+        self._end_simulation()
+
+    def _start_step(self, action: ActionArray) -> None:
+        """Check ``action`` and start it; the world is then stepped ``_substeps`` x ``_dt``."""
         if self.world is None:
             raise RuntimeError("step() called before reset()")
         action_id, target_slots = self._validate(action)
         self._act(action_id, target_slots)
-        for _ in range(self._substeps):
-            self.world.step(self._dt)
+
+    def _end_simulation(self) -> None:
+        """After the world's substeps: who left the lobby in them."""
         self._missed = self._departures()
 
     def _outcome(self, action: ActionArray) -> tuple[float, bool, bool]:

@@ -33,6 +33,7 @@ from gymnasium.vector.utils import batch_space
 from envs.lobby_env import LobbyGreetingEnv
 from lobby_sim.actions import ActionLibrary, default_library
 from lobby_sim.tokens_batch import observe_many
+from lobby_sim.world import step_worlds
 
 
 def vector_seeds(seed: int | Sequence[int | None] | None, num_envs: int) -> list[int | None]:
@@ -256,8 +257,9 @@ class LobbyVectorEnv(PerLobbyVectorEnv):
             if self._autoreset[i]:
                 infos[i] = self._reset_lobby(i, None)
             else:
-                env._simulate(actions[i])
+                env._start_step(actions[i])
                 stepping.append(i)
+        self._simulate_lobbies(stepping)
         self._observe_lobbies(stepping)
         for i in stepping:
             env = self.envs[i]
@@ -275,6 +277,24 @@ class LobbyVectorEnv(PerLobbyVectorEnv):
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
             self._autoreset = terminated | truncated
         return rewards, terminated, truncated, infos
+
+    def _simulate_lobbies(self, rows: Sequence[int]) -> None:
+        """Step the worlds of lobbies ``rows`` through their substeps, all at once.
+
+        Lobbies with the same physics step and substep count step together
+        (:func:`lobby_sim.world.step_worlds`: the steering and the poses of all their
+        pedestrians in one set of arrays), as each would in its own ``step``.
+        """
+        groups: dict[tuple[int, float], list[LobbyGreetingEnv]] = {}
+        for i in rows:
+            env = self.envs[i]
+            groups.setdefault((env._substeps, env._dt), []).append(env)
+        for (substeps, dt), envs in groups.items():
+            worlds = [env.world for env in envs]
+            for _ in range(substeps):
+                step_worlds(worlds, dt)
+            for env in envs:
+                env._end_simulation()
 
     def _observe_lobbies(self, rows: Sequence[int]) -> None:
         """Observe lobbies ``rows`` after :meth:`LobbyGreetingEnv._simulate`.

@@ -9,6 +9,7 @@ The world knows nothing of rewards, observation spaces or time limits.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -517,7 +518,20 @@ class World:
     # the step
 
     def step(self, dt: float) -> None:
-        """Advance the world by ``dt`` seconds (the env uses 1 / sim_hz)."""
+        """Advance the world by ``dt`` seconds (the env uses 1 / sim_hz).
+
+        :func:`step_worlds` steps several worlds in the same phases, with the steering and
+        the pose update computed over all of them at once.
+        """
+        if self._begin_step(dt):
+            self._steer(max(STEER_PERIOD, dt), dt)
+        if self._physics_step(dt):
+            self._update_poses()
+            self._end_steer_period()
+        self._robot_step(dt)
+
+    def _begin_step(self, dt: float) -> bool:
+        """Arrivals and (when due) behaviours; whether the pedestrians steer in this step."""
         if not dt > 0:
             raise ValueError(f"dt: expected a positive time step [s], got {dt!r}")
         self._arrivals()
@@ -525,16 +539,24 @@ class World:
         if self._since_tick >= BEHAVIOUR_PERIOD - 1e-9 or self._dirty:
             self._behaviour_tick(self._since_tick)
             self._since_tick = 0.0
-        if self._since_steer == 0.0:
-            self._steer(max(STEER_PERIOD, dt), dt)
+        return self._since_steer == 0.0 and bool(self.peds)
+
+    def _physics_step(self, dt: float) -> bool:
+        """Step the physics; whether a steering period ended (the bodies are then read back)."""
         self.space.step(dt)
         self.time += dt
         self._since_steer += dt
         if self._since_steer >= STEER_PERIOD - 1e-9:
             self._read_bodies()
-            self._update_poses(self._since_steer)
-            self._since_steer = 0.0
-            self._departures()
+            return True
+        return False
+
+    def _end_steer_period(self) -> None:
+        """After the poses of a steering period: departures, and the next period begins."""
+        self._since_steer = 0.0
+        self._departures()
+
+    def _robot_step(self, dt: float) -> None:
         if self.robot.busy(self.time):
             self._aim_head()
         self.robot.update(dt, self.time)
@@ -667,51 +689,11 @@ class World:
         return state[:, :2], state[:, 2:]
 
     def _steer(self, period: float, dt: float) -> None:
-        """Social-force steering for everyone at once, handed to pymunk as velocities.
+        """Social-force steering for everyone at once, handed to pymunk as forces."""
+        steer_worlds([self], period, dt)
 
-        Positions and velocities are complex numbers (x + iy) here: half the numpy calls of
-        (n, 2) arrays, and numpy call overhead is what costs at 10-30 pedestrians.
-        """
-        n = len(self.peds)
-        if n == 0:
-            return
-        cfg = self.cfg.pedestrians
-        z = self._pos[:, 0] + 1j * self._pos[:, 1]
-        v = self._vel[:, 0] + 1j * self._vel[:, 1]
-        d = self._target_z - z
-        dist = np.abs(d)
-        # Slow down on the last half metre so people stop at their spot.
-        speed = np.where(self._final, self._speed * np.minimum(1.0, dist * 2.0), self._speed)
-        want = d * (speed / np.maximum(dist, 1e-6))
-        if self._any_hold:  # photographers step back to their spot (speed 0 above)
-            want += np.where(self._hold, np.minimum(HOLD_GAIN, HOLD_SPEED_MAX
-                                                    / np.maximum(dist, 1e-9)), 0.0) * d
-        form = self._form_rows
-        if form is not None:  # party members: the group term instead (Moussaid et al. 2010)
-            want[form] = formation_velocity(z[form], self._form_party, self._form_size,
-                                            self._form_slot, self._target_z[form],
-                                            self._speed[form])
-        acc = (want - v) * (1.0 / cfg.relaxation_time)
-        if n > 1:
-            diff = z[:, None] - z[None, :]  # from j to i
-            r = np.abs(diff)
-            r[self._diag(n)] = np.inf
-            nij = diff / r
-            # exp() of far pairs underflows to ~0: no explicit cutoff needed.
-            mag = cfg.social_strength * np.exp((2 * cfg.radius - r) * (1.0 / cfg.social_range))
-            if self._repulsion_scale is not None:
-                mag *= self._repulsion_scale
-            e = v / np.maximum(np.abs(v), 1e-6)
-            cos_phi = -(e.conj()[:, None] * nij).real  # > 0: j is in front of i
-            acc += ((mag * (ANISOTROPY_W0 + ANISOTROPY_W1 * cos_phi)) * nij).sum(1)
-        wall = self._walls(self._pos)
-        new = v + (acc + (wall[:, 0] + 1j * wall[:, 1])) * period
-        new *= np.minimum(1.0, self._cap / np.maximum(np.abs(new), 1e-9))
-        # The change of velocity over the steering period goes in as a force over one physics
-        # step, not as a velocity: pymunk moves
-        # bodies with their velocity *before* it solves contacts, so an overwritten velocity
-        # would throw the contact impulses away and let people walk through each other.
-        force = (new - v) * (PED_MASS / dt)
+    def _apply_forces(self, force: np.ndarray) -> None:
+        """Give pymunk the steering ``force`` (P,) complex [N] of ``self.peds``, for one step."""
         rows = np.zeros((self._native_count, 2))
         mine = force[self._native_to_ours]
         rows[self._native_rows, 0] = mine.real
@@ -729,33 +711,9 @@ class World:
             idx = cls._diag_cache[n] = np.diag_indices(n)
         return idx
 
-    def _update_poses(self, dt: float) -> None:
-        n = len(self.peds)
-        if n == 0:
-            return
-        cfg = self.cfg.pedestrians
-        vel = self._vel
-        speed = np.sqrt((vel * vel).sum(1))
-        moving = speed > 0.25
-        heading = np.arctan2(vel[:, 1], vel[:, 0])
-        standing = np.where(self._has_face, self._face, self._body_yaw)
-        self._body_yaw = _turn_toward(self._body_yaw, np.where(moving, heading, standing),
-                                      cfg.body_turn_rate * dt)
-        head_target = self._body_yaw + self._head_off
-        if self._any_look:
-            look = self._look - self._pos
-            head_target = np.where(self._has_look, np.arctan2(look[:, 1], look[:, 0]),
-                                   head_target)
-        rel = np.minimum(np.maximum(_wrap(head_target - self._body_yaw), -1.4), 1.4)
-        self._head_yaw = _turn_toward(self._head_yaw, self._body_yaw + rel,
-                                      cfg.head_turn_rate * dt)
-        step = moving * dt
-        self._walked += speed * step
-        self._walk_time += step
-        if int(self.time + 1e-9) != int(self.time - dt + 1e-9):  # sample the heading at 1 Hz
-            turned = moving & (np.abs(_wrap(heading - self._last_heading)) > HEADING_CHANGE)
-            self._turns += turned
-            self._last_heading = np.where(moving, heading, self._last_heading)
+    def _update_poses(self) -> None:
+        """Body and head yaw, walked distance and turns after the steering period just ended."""
+        update_poses_worlds([self])
 
     def _departures(self) -> None:
         n = len(self.peds)
@@ -854,3 +812,163 @@ class World:
             robot_targets=self.robot.targets,
             **arrays,
         )
+
+
+# -----------------------------------------------------------------------------------------
+# several worlds at once
+
+
+def step_worlds(worlds: Sequence[World], dt: float) -> None:
+    """Advance every world by ``dt`` seconds: ``for w in worlds: w.step(dt)``, bit for bit.
+
+    The phases of :meth:`World.step` run world after world, except the two that are array
+    work over the pedestrians: the steering (:func:`steer_worlds`, one call per group of
+    worlds with the same number of pedestrians and the same pedestrian config) and the pose
+    update (:func:`update_poses_worlds`, one call). The worlds are independent (each has its
+    own space and generator), so the order in which their phases interleave changes nothing.
+    """
+    steering = [w for w in worlds if w._begin_step(dt)]
+    groups: dict[tuple, list[World]] = {}
+    for w in steering:
+        groups.setdefault((len(w.peds), w.cfg.pedestrians, id(w._walls)), []).append(w)
+    for group in groups.values():
+        steer_worlds(group, max(STEER_PERIOD, dt), dt)
+    posing = [w for w in worlds if w._physics_step(dt)]
+    update_poses_worlds(posing)
+    for w in posing:
+        w._end_steer_period()
+    for w in worlds:
+        w._robot_step(dt)
+
+
+def _stacked(arrays: list[np.ndarray]) -> np.ndarray:
+    """``np.stack(arrays)`` of equal-shape arrays; a view for one (the single world copies nothing).
+
+    ``np.array`` of the list: the same array as ``np.stack``, at a quarter of its call cost.
+    """
+    return arrays[0][None] if len(arrays) == 1 else np.array(arrays)
+
+
+def steer_worlds(worlds: Sequence[World], period: float, dt: float) -> None:
+    """Social-force steering of ``worlds``, computed over all of them in one set of arrays.
+
+    The worlds must have the same number of pedestrians n >= 1, the same pedestrian config and
+    the same wall-force field (:func:`step_worlds` groups them so). Each gets, bit for bit, the
+    forces its own :meth:`World._steer` gives: every operation is elementwise or a sum over one
+    world's n pedestrians (numpy's pairwise summation depends on the length summed, which is
+    why the worlds are grouped by n rather than padded to one size).
+
+    Positions and velocities are complex numbers (x + iy): half the numpy calls of (n, 2)
+    arrays, and numpy call overhead is what costs at 10-30 pedestrians.
+
+    Args:
+        worlds: K worlds of n pedestrians each.
+        period: the steering period the velocity change is spread over [s].
+        dt: the physics step the force acts for [s].
+    """
+    first = worlds[0]
+    cfg = first.cfg.pedestrians
+    n = len(first.peds)
+    pos = _stacked([w._pos for w in worlds])  # (K, n, 2)
+    vel = _stacked([w._vel for w in worlds])
+    z = pos[..., 0] + 1j * pos[..., 1]
+    v = vel[..., 0] + 1j * vel[..., 1]
+    d = _stacked([w._target_z for w in worlds]) - z
+    dist = np.abs(d)
+    speed = _stacked([w._speed for w in worlds])
+    # Slow down on the last half metre so people stop at their spot.
+    speed = np.where(_stacked([w._final for w in worlds]), speed * np.minimum(1.0, dist * 2.0),
+                     speed)
+    want = d * (speed / np.maximum(dist, 1e-6))
+    holding = [k for k, w in enumerate(worlds) if w._any_hold]
+    if holding:  # photographers step back to their spot (speed 0 above)
+        hold = _stacked([worlds[k]._hold for k in holding])
+        want[holding] += np.where(hold, np.minimum(HOLD_GAIN, HOLD_SPEED_MAX / np.maximum(
+            dist[holding], 1e-9)), 0.0) * d[holding]
+    for k, w in enumerate(worlds):
+        form = w._form_rows
+        if form is not None:  # party members: the group term instead (Moussaid et al. 2010)
+            want[k, form] = formation_velocity(z[k, form], w._form_party, w._form_size,
+                                               w._form_slot, w._target_z[form], w._speed[form])
+    acc = (want - v) * (1.0 / cfg.relaxation_time)
+    if n > 1:
+        diff = z[:, :, None] - z[:, None, :]  # from j to i
+        r = np.abs(diff)
+        r[(slice(None), *World._diag(n))] = np.inf
+        nij = diff / r
+        # exp() of far pairs underflows to ~0: no explicit cutoff needed.
+        mag = cfg.social_strength * np.exp((2 * cfg.radius - r) * (1.0 / cfg.social_range))
+        for k, w in enumerate(worlds):
+            if w._repulsion_scale is not None:
+                mag[k] *= w._repulsion_scale
+        e = v / np.maximum(np.abs(v), 1e-6)
+        cos_phi = -(e.conj()[:, :, None] * nij).real  # > 0: j is in front of i
+        acc += ((mag * (ANISOTROPY_W0 + ANISOTROPY_W1 * cos_phi)) * nij).sum(2)
+    wall = first._walls(pos.reshape(-1, 2)).reshape(pos.shape)
+    new = v + (acc + (wall[..., 0] + 1j * wall[..., 1])) * period
+    new *= np.minimum(1.0, _stacked([w._cap for w in worlds]) / np.maximum(np.abs(new), 1e-9))
+    # The change of velocity over the steering period goes in as a force over one physics
+    # step, not as a velocity: pymunk moves bodies with their velocity *before* it solves
+    # contacts, so an overwritten velocity would throw the contact impulses away and let
+    # people walk through each other.
+    force = (new - v) * (PED_MASS / dt)
+    for k, w in enumerate(worlds):
+        w._apply_forces(force[k])
+
+
+_POSE_INPUTS = ("_vel", "_pos", "_face", "_has_face", "_look", "_has_look", "_head_off")
+_POSE_STATE = ("_body_yaw", "_head_yaw", "_walked", "_walk_time", "_turns", "_last_heading")
+
+
+def update_poses_worlds(worlds: Sequence[World]) -> None:
+    """Every world's poses after its steering period (``World._since_steer``), in one pass.
+
+    Body and head yaw turn at the config's rates, walked distance and time grow, and headings
+    are sampled at 1 Hz (turn counts). The pedestrians of all worlds are concatenated: every
+    operation is elementwise, so each world gets bit for bit what it would alone. Worlds
+    without pedestrians are skipped.
+    """
+    worlds = [w for w in worlds if w.peds]
+    if not worlds:
+        return
+    counts = [len(w.peds) for w in worlds]
+
+    def rows(values: list) -> np.ndarray:  # one value per world -> one per pedestrian
+        return np.repeat(np.array(values), counts) if len(worlds) > 1 else np.array(values[0])
+
+    def joined(name: str) -> np.ndarray:
+        parts = [getattr(w, name) for w in worlds]
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    vel, pos, face, has_face, look, has_look, head_off = (joined(a) for a in _POSE_INPUTS)
+    body_yaw, head_yaw, walked, walk_time, turns, last_heading = (joined(a) for a in _POSE_STATE)
+    dt = rows([w._since_steer for w in worlds])
+    body_rate = rows([w.cfg.pedestrians.body_turn_rate for w in worlds])
+    head_rate = rows([w.cfg.pedestrians.head_turn_rate for w in worlds])
+    speed = np.sqrt((vel * vel).sum(1))
+    moving = speed > 0.25
+    heading = np.arctan2(vel[:, 1], vel[:, 0])
+    standing = np.where(has_face, face, body_yaw)
+    body_yaw = _turn_toward(body_yaw, np.where(moving, heading, standing), body_rate * dt)
+    head_target = body_yaw + head_off
+    if any(w._any_look for w in worlds):
+        to_look = look - pos
+        head_target = np.where(has_look, np.arctan2(to_look[:, 1], to_look[:, 0]), head_target)
+    rel = np.minimum(np.maximum(_wrap(head_target - body_yaw), -1.4), 1.4)
+    head_yaw = _turn_toward(head_yaw, body_yaw + rel, head_rate * dt)
+    step = moving * dt
+    walked = walked + speed * step
+    walk_time = walk_time + step
+    # Sample the heading at 1 Hz: in the worlds whose clock passed a whole second.
+    sampled = [int(w.time + 1e-9) != int(w.time - w._since_steer + 1e-9) for w in worlds]
+    if any(sampled):
+        sample = rows(sampled)
+        turned = moving & (np.abs(_wrap(heading - last_heading)) > HEADING_CHANGE)
+        turns = turns + (turned & sample)
+        last_heading = np.where(moving & sample, heading, last_heading)
+    state = (body_yaw, head_yaw, walked, walk_time, turns, last_heading)
+    start = 0
+    for w, n in zip(worlds, counts):
+        for name, values in zip(_POSE_STATE, state):
+            setattr(w, name, values[start:start + n])
+        start += n

@@ -216,6 +216,46 @@ def test_same_seed_same_snapshots_bit_for_bit():
     assert a != c
 
 
+def test_stepping_worlds_together_equals_stepping_each_alone(monkeypatch):
+    from lobby_sim import world as world_module
+
+    # A busy lobby of every intention (photographers hold their spot, groups walk in
+    # formation), and worlds whose clocks differ (one starts 0.05 s later: it steers and
+    # samples its heading in other steps than the rest).
+    cfg = load_scenario("a_lobby", {"arrivals.rate_per_minute": 12.0})
+    make = [lambda s=s: World(cfg, np.random.default_rng(s), warmup=20.0) for s in range(10)]
+    alone, together = [m() for m in make], [m() for m in make]
+    alone[3].step(DT)
+    together[3].step(DT)
+    sizes, holds, forms = [], [], []
+    steer = world_module.steer_worlds
+
+    def spy(worlds, period, dt):
+        sizes.append(len(worlds))
+        holds.append(sum(w._any_hold for w in worlds))
+        forms.append(sum(w._form_rows is not None for w in worlds))
+        steer(worlds, period, dt)
+
+    monkeypatch.setattr(world_module, "steer_worlds", spy)
+    snaps_alone, snaps_together = [], []
+    for i in range(int(round(90.0 / DT))):
+        for w in alone:
+            w.step(DT)
+        world_module.step_worlds(together, DT)
+        if i % 10 == 0:
+            snaps_alone += [w.snapshot() for w in alone]
+            snaps_together += [w.snapshot() for w in together]
+    assert snapshot_bytes(snaps_together) == snapshot_bytes(snaps_alone)
+    for a, b in zip(alone, together):
+        np.testing.assert_array_equal(a._turns, b._turns)
+        np.testing.assert_array_equal(a._walked, b._walked)
+    # The batched paths ran: groups of several worlds, with holds and formations among them.
+    together_calls = [(k, h, f) for k, h, f in zip(sizes, holds, forms) if k > 1]
+    assert len(together_calls) > 100
+    assert any(0 < h < k for k, h, _ in together_calls)
+    assert any(0 < f < k for k, _, f in together_calls)
+
+
 def test_warmup_fills_the_lobby_and_resets_the_clock():
     cfg = load_scenario("a_lobby")
     counts = []
