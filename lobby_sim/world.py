@@ -841,22 +841,15 @@ def step_worlds(worlds: Sequence[World], dt: float) -> None:
         w._robot_step(dt)
 
 
-def _stacked(arrays: list[np.ndarray]) -> np.ndarray:
-    """``np.stack(arrays)`` of equal-shape arrays; a view for one (the single world copies nothing).
-
-    ``np.array`` of the list: the same array as ``np.stack``, at a quarter of its call cost.
-    """
-    return arrays[0][None] if len(arrays) == 1 else np.array(arrays)
-
-
 def steer_worlds(worlds: Sequence[World], period: float, dt: float) -> None:
     """Social-force steering of ``worlds``, computed over all of them in one set of arrays.
 
     The worlds must have the same number of pedestrians n >= 1, the same pedestrian config and
     the same wall-force field (:func:`step_worlds` groups them so). Each gets, bit for bit, the
-    forces its own :meth:`World._steer` gives: every operation is elementwise or a sum over one
-    world's n pedestrians (numpy's pairwise summation depends on the length summed, which is
-    why the worlds are grouped by n rather than padded to one size).
+    forces it would get alone: every operation is elementwise or a sum over one world's n
+    pedestrians (numpy's pairwise summation depends on the length summed, which is why the
+    worlds are grouped by n rather than padded to one size). One world alone (what
+    :meth:`World.step` calls) works on its own (n,) arrays, without stacking them.
 
     Positions and velocities are complex numbers (x + iy): half the numpy calls of (n, 2)
     arrays, and numpy call overhead is what costs at 10-30 pedestrians.
@@ -867,53 +860,62 @@ def steer_worlds(worlds: Sequence[World], period: float, dt: float) -> None:
         dt: the physics step the force acts for [s].
     """
     first = worlds[0]
+    one = len(worlds) == 1
+
+    def stacked(name: str) -> np.ndarray:  # (K, n, ...), or the world's own (n, ...) array
+        # np.array of the list: the same array as np.stack, at a quarter of its call cost.
+        return getattr(first, name) if one else np.array([getattr(w, name) for w in worlds])
+
+    def part(a: np.ndarray, k: int) -> np.ndarray:  # world k's rows of a stacked array (a view)
+        return a if one else a[k]
+
     cfg = first.cfg.pedestrians
     n = len(first.peds)
-    pos = _stacked([w._pos for w in worlds])  # (K, n, 2)
-    vel = _stacked([w._vel for w in worlds])
+    pos, vel = stacked("_pos"), stacked("_vel")
     z = pos[..., 0] + 1j * pos[..., 1]
     v = vel[..., 0] + 1j * vel[..., 1]
-    d = _stacked([w._target_z for w in worlds]) - z
+    d = stacked("_target_z") - z
     dist = np.abs(d)
-    speed = _stacked([w._speed for w in worlds])
+    speed = stacked("_speed")
     # Slow down on the last half metre so people stop at their spot.
-    speed = np.where(_stacked([w._final for w in worlds]), speed * np.minimum(1.0, dist * 2.0),
-                     speed)
+    speed = np.where(stacked("_final"), speed * np.minimum(1.0, dist * 2.0), speed)
     want = d * (speed / np.maximum(dist, 1e-6))
     holding = [k for k, w in enumerate(worlds) if w._any_hold]
     if holding:  # photographers step back to their spot (speed 0 above)
-        hold = _stacked([worlds[k]._hold for k in holding])
-        want[holding] += np.where(hold, np.minimum(HOLD_GAIN, HOLD_SPEED_MAX / np.maximum(
-            dist[holding], 1e-9)), 0.0) * d[holding]
+        sel = slice(None) if len(holding) == len(worlds) else holding
+        want[sel] += np.where(stacked("_hold")[sel], np.minimum(HOLD_GAIN, HOLD_SPEED_MAX / (
+            np.maximum(dist[sel], 1e-9))), 0.0) * d[sel]
     for k, w in enumerate(worlds):
         form = w._form_rows
         if form is not None:  # party members: the group term instead (Moussaid et al. 2010)
-            want[k, form] = formation_velocity(z[k, form], w._form_party, w._form_size,
-                                               w._form_slot, w._target_z[form], w._speed[form])
+            part(want, k)[form] = formation_velocity(
+                part(z, k)[form], w._form_party, w._form_size, w._form_slot,
+                w._target_z[form], w._speed[form])
     acc = (want - v) * (1.0 / cfg.relaxation_time)
     if n > 1:
-        diff = z[:, :, None] - z[:, None, :]  # from j to i
+        diff = z[..., :, None] - z[..., None, :]  # from j to i
         r = np.abs(diff)
-        r[(slice(None), *World._diag(n))] = np.inf
+        r[(Ellipsis, *World._diag(n))] = np.inf
         nij = diff / r
         # exp() of far pairs underflows to ~0: no explicit cutoff needed.
         mag = cfg.social_strength * np.exp((2 * cfg.radius - r) * (1.0 / cfg.social_range))
         for k, w in enumerate(worlds):
             if w._repulsion_scale is not None:
-                mag[k] *= w._repulsion_scale
+                mine = part(mag, k)
+                mine *= w._repulsion_scale
         e = v / np.maximum(np.abs(v), 1e-6)
-        cos_phi = -(e.conj()[:, :, None] * nij).real  # > 0: j is in front of i
-        acc += ((mag * (ANISOTROPY_W0 + ANISOTROPY_W1 * cos_phi)) * nij).sum(2)
+        cos_phi = -(e.conj()[..., :, None] * nij).real  # > 0: j is in front of i
+        acc += ((mag * (ANISOTROPY_W0 + ANISOTROPY_W1 * cos_phi)) * nij).sum(-1)
     wall = first._walls(pos.reshape(-1, 2)).reshape(pos.shape)
     new = v + (acc + (wall[..., 0] + 1j * wall[..., 1])) * period
-    new *= np.minimum(1.0, _stacked([w._cap for w in worlds]) / np.maximum(np.abs(new), 1e-9))
+    new *= np.minimum(1.0, stacked("_cap") / np.maximum(np.abs(new), 1e-9))
     # The change of velocity over the steering period goes in as a force over one physics
     # step, not as a velocity: pymunk moves bodies with their velocity *before* it solves
     # contacts, so an overwritten velocity would throw the contact impulses away and let
     # people walk through each other.
     force = (new - v) * (PED_MASS / dt)
     for k, w in enumerate(worlds):
-        w._apply_forces(force[k])
+        w._apply_forces(part(force, k))
 
 
 _POSE_INPUTS = ("_vel", "_pos", "_face", "_has_face", "_look", "_has_look", "_head_off")
@@ -932,13 +934,14 @@ def update_poses_worlds(worlds: Sequence[World]) -> None:
     if not worlds:
         return
     counts = [len(w.peds) for w in worlds]
+    one = len(worlds) == 1
 
-    def rows(values: list) -> np.ndarray:  # one value per world -> one per pedestrian
-        return np.repeat(np.array(values), counts) if len(worlds) > 1 else np.array(values[0])
+    def rows(values: list) -> Any:  # one value per world -> one per pedestrian
+        return values[0] if one else np.repeat(np.array(values), counts)
 
     def joined(name: str) -> np.ndarray:
-        parts = [getattr(w, name) for w in worlds]
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+        return getattr(worlds[0], name) if one else np.concatenate(
+            [getattr(w, name) for w in worlds])
 
     vel, pos, face, has_face, look, has_look, head_off = (joined(a) for a in _POSE_INPUTS)
     body_yaw, head_yaw, walked, walk_time, turns, last_heading = (joined(a) for a in _POSE_STATE)
@@ -970,5 +973,5 @@ def update_poses_worlds(worlds: Sequence[World]) -> None:
     start = 0
     for w, n in zip(worlds, counts):
         for name, values in zip(_POSE_STATE, state):
-            setattr(w, name, values[start:start + n])
+            setattr(w, name, values if one else values[start:start + n])
         start += n
