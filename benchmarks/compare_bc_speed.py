@@ -24,7 +24,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
+from commit_trees import REPO, commit_worktree, run_in_tree  # beside this file
 
 # Runs inside either tree (the old one may lack ``packed_features``): one line of JSON.
 SNIPPET = r"""
@@ -44,13 +44,6 @@ if __name__ == "__main__":
                        progress=False, processes=2))
     print(json.dumps([h["train_samples_per_s"] for h in res["history"]]))
 """
-
-
-def _run(tree: Path, data: Path, script: Path) -> list[float]:
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    out = subprocess.run([sys.executable, str(script), str(data)], cwd=tree, env=env,
-                         check=True, capture_output=True, text=True).stdout
-    return json.loads(out.strip().splitlines()[-1])
 
 
 def parts(data: Path) -> None:
@@ -119,22 +112,16 @@ def main(argv: list[str] | None = None) -> None:
                            cwd=REPO, check=True, env={**os.environ, "PYTHONPATH": str(REPO)})
         if args.parts:
             parts(data)
-        old = tmp / "old"
-        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-q", str(old),
-                        args.old], check=True)
         script = tmp / "bc_speed_snippet.py"
         save_text(script, SNIPPET)
         runs: dict[str, list[float]] = {"old": [], "new": []}
-        try:
+        with commit_worktree(args.old, tmp / "old") as old:
             for r in range(args.rounds):
                 for name, tree in (("old", old), ("new", REPO)):
-                    sps = _run(tree, data, script)
+                    sps = json.loads(run_in_tree(tree, script, str(data)))
                     runs[name] += sps[1:]
                     print(f"round {r + 1}: {name} ({args.old if name == 'old' else 'this tree'})"
                           f" {' '.join(f'{x:.0f}' for x in sps)} samples/s", flush=True)
-        finally:
-            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(old)],
-                           check=False)
         a, b = statistics.median(runs["old"]), statistics.median(runs["new"])
         print(f"\nmedian samples/s of epochs 2-3: {args.old} {a:.0f}, this tree {b:.0f}; "
               f"ratio {b / a:.2f}x")
