@@ -6,6 +6,8 @@ env (:mod:`envs.vector`) with B lobbies in one process, the same B over 2 worker
 shared-memory observations, and PySocialForce (the optional ``bench`` extra) stepping the same
 number of pedestrians for the same simulated time. Also dataset generation with expert labels.
 
+Also the native env with its worlds stepped one by one against together (``step_worlds``).
+
 Run: ``lobby-sim bench env`` (or ``python benchmarks/bench_env.py`` from a checkout).
 """
 
@@ -106,6 +108,40 @@ def pysocialforce(n: int, sim_seconds: float) -> tuple[float, float] | None:
     return steps / wall, steps * dt / wall
 
 
+def worlds_together_rates(n: int, num_envs: int, rounds: int = 4, steps: int = 24
+                          ) -> tuple[float, float]:
+    """Lobby-steps/s of the native env stepping its worlds one by one, and together.
+
+    Two envs in this process, the same seeds: one as the vector env steps (``step_worlds``:
+    the steering and poses of all lobbies at once), one with each lobby's world stepped
+    alone, as before; timed in turns, ``steps`` steps a turn, the best turn of each kept.
+    """
+    from envs.vector import LobbyVectorEnv
+
+    class OneByOne(LobbyVectorEnv):
+        def _simulate_lobbies(self, rows):
+            for i in rows:
+                env = self.envs[i]
+                for _ in range(env._substeps):
+                    env.world.step(env._dt)
+                env._end_simulation()
+
+    pair = [cls(num_envs, copy=False, **env_kwargs(n)) for cls in (OneByOne, LobbyVectorEnv)]
+    best = [0.0, 0.0]
+    for vec in pair:
+        vec.reset(seed=0)
+    actions = np.zeros(pair[0].action_space.shape, np.int64)
+    for _ in range(rounds):
+        for k, vec in enumerate(pair):
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                vec.step(actions)
+            best[k] = max(best[k], steps * num_envs / (time.perf_counter() - t0))
+    for vec in pair:
+        vec.close()
+    return best[0], best[1]
+
+
 GENERATION_SETUPS = (("1 process, one episode at a time", {"lobbies": 1}),
                      ("1 process, 8 lobbies per task", {"lobbies": 8}),
                      ("2 processes, 4 lobbies per task", {"lobbies": 4, "workers": 2}))
@@ -150,6 +186,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         peer = pysocialforce(n, sim_seconds=30.0)
         rows.append({"n": n, "present": present, "single": rate, "vec2": vec, "batch": batch,
                      "procs": procs, "procs_b": sizes[-1], "psf": peer})
+    together = {n: worlds_together_rates(n, 32) for n in args.counts}
     gen = generation_rates()
     print(f"baseline: {base / 1e3:.0f} k small numpy ops/s (same process)\n")
     print("Lobby-steps per second (one step of one lobby = 0.25 s simulated); 'x' = ratio to "
@@ -168,6 +205,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
         psf = (f"{r['psf'][0]:.0f} | {best / r['psf'][0]:.2f}" if r["psf"]
                else "not installed | -")
         print(f"| {r['n']} | {r['present']:.1f} | {one:.0f} | {vec} | {bat} | {procs} | {psf} |")
+    print("\nThe native env at B 32 (1 process, NULL actions), its worlds stepped one by one and "
+          "together (`step_worlds`), timed in turns (lobby-steps/s):\n")
+    print("| pedestrians | worlds one by one | together | x |")
+    print("|---:|---:|---:|---:|")
+    for n, (alone, both) in together.items():
+        print(f"| {n} | {alone:.0f} | {both:.0f} | {both / alone:.2f} |")
     print("\nDataset generation with expert labels (a_lobby, 8 episodes, best of 2 in turns):\n")
     print("| setup | steps/s | x one at a time |")
     print("|---|---:|---:|")
