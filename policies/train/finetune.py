@@ -270,7 +270,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     if val_every:
         validation = OnlineValidation(out, val_every, val_episodes, {
             "scenario": scenario, "overrides": overrides,
-            "self_memory": init_config.use_self_memory})
+            "self_memory": init_config.use_self_memory}, report=progress)
     callbacks = CallbackList([
         PhaseThreads(),  # first: the BC term's steps at rollout end get the update's threads
         RollingCheckpoint(checkpoint_every, ckpt_dir, keep_checkpoints),

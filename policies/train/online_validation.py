@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -105,6 +106,14 @@ def reference_policies(vec: LobbyVectorEnv, seed: int) -> dict[str, Any]:
     return {"expert": lambda obs, info: info["expert_action"], "reactive": answer}
 
 
+def report_line(scores: dict[str, float], best: dict[str, float],
+                expert: dict[str, float]) -> str:
+    """One evaluation as a line: its scores, the best so far and the expert's reward."""
+    return (f"validation at {scores['steps']:,} env-steps: reward {scores['reward']:.2f}, "
+            f"success {scores['success']:.0%}, annoyance {scores['annoyance']:.1%} "
+            f"(best {best['reward']:.2f} at {best['steps']:,}; expert {expert['reward']:.2f})")
+
+
 def lineage_of(evaluations: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The evaluations of the policies the run's final model descends from.
 
@@ -151,15 +160,18 @@ class OnlineValidation(BaseCallback):
         env_kwargs: :class:`envs.lobby_env.LobbyGreetingEnv`'s arguments of the training env
             (scenario, overrides, self_memory).
         seed: the first validation seed.
+        report: print one line per evaluation on stderr (beside the progress bar), so that
+            a long run shows how it is doing without opening its files.
     """
 
     def __init__(self, out: str | Path, every: int, episodes: int, env_kwargs: dict[str, Any],
-                 seed: int = VALIDATION_SEED):
+                 seed: int = VALIDATION_SEED, report: bool = False):
         super().__init__()
         if every < 1 or episodes < 1:
             raise ValueError(f"--val-every and --val-episodes: expected positive numbers, got "
                              f"{every}, {episodes}")
         self.out, self.every, self.episodes, self.seed = Path(out), every, episodes, seed
+        self.report = report
         self.env_kwargs = dict(env_kwargs)
         self.history: list[dict[str, float]] = []
         self.references: dict[str, dict[str, float]] = {}
@@ -232,4 +244,9 @@ class OnlineValidation(BaseCallback):
                                             "evaluations": self.history}, indent=1)
         plot_curve(self.history, self.references, self.out / CURVE_FILE)
         self._next = self.num_timesteps + self.every
+        if self.report:
+            from tqdm import tqdm
+
+            best = max(self.history, key=lambda h: h["reward"])  # abandoned ones too
+            tqdm.write(report_line(scores, best, self.references["expert"]), file=sys.stderr)
         return scores

@@ -408,9 +408,10 @@ def test_finetune_logs_to_tensorboard_as_well_as_csv(tiny_bc_run, tmp_path):
 
 
 def test_online_validation_keeps_the_best_policy_and_logs_what_rollouts_did(tiny_bc_run,
-                                                                            tmp_path):
+                                                                            tmp_path, capsys):
     import csv
     import json
+    import re
 
     from stable_baselines3 import PPO
 
@@ -420,13 +421,17 @@ def test_online_validation_keeps_the_best_policy_and_logs_what_rollouts_did(tiny
 
     out = tmp_path / "ft_val"
     m = finetune(tiny_bc_run, "a_lobby", 96, 1, out, overrides=SMALL, n_steps=32,
-                 batch_size=32, checkpoint_every=96, progress=False, val_every=32,
+                 batch_size=32, checkpoint_every=96, progress=True, val_every=32,
                  val_episodes=2)
     saved = json.loads((out / "validation.json").read_text())
     history, refs = saved["evaluations"], saved["references"]
     assert set(refs) == {"expert", "reactive"} and (out / "validation.png").is_file()
     # At the start (the BC policy), after each of the 3 updates (the last at the end).
     assert [h["steps"] for h in history] == [0, 32, 64, 96]
+    # Each evaluation is also one line on stderr, beside the progress bar.
+    said = re.findall(r"validation at (\d+) env-steps: reward (-?\d+\.\d\d)",
+                      capsys.readouterr().err)
+    assert said == [(str(h["steps"]), f"{h['reward']:.2f}") for h in history]
     best = max(history, key=lambda h: h["reward"])
     assert m["validation"]["best_reward"] == best["reward"]
     assert m["validation"]["best_steps"] == best["steps"]
@@ -597,6 +602,15 @@ def test_continued_csv_keeps_rows_up_to_the_checkpoint_and_refuses_a_foreign_fil
     assert lines[1:] == ['1,32,"x,y",', "2,64,,", '4,128,"w",0.5']
     ContinuedCSV(path, 0).close()  # a fresh run starts the log afresh
     assert path.read_text() == ""
+
+
+def test_a_validation_line_says_the_scores_the_best_and_the_expert():
+    from policies.train.online_validation import report_line
+
+    line = report_line({"steps": 65536, "reward": 0.984, "success": 0.541, "annoyance": 0.0641},
+                       {"steps": 0, "reward": 1.131}, {"reward": 2.302})
+    assert line == ("validation at 65,536 env-steps: reward 0.98, success 54%, annoyance 6.4% "
+                    "(best 1.13 at 0; expert 2.30)")
 
 
 def test_online_validation_resumed_from_an_earlier_checkpoint_abandons_the_later_evaluations(
