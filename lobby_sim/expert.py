@@ -40,6 +40,11 @@ COOLDOWN = 30.0
 PASSER_GREET_DISTANCE = 3.0
 """Unhurried passers who look at the robot within this distance get a casual greeting [m]."""
 
+NEAREST_OPPORTUNITY = min(SOCIAL_ZONE[0], SERVICE_ZONE[0])
+FARTHEST_OPPORTUNITY = max(SOCIAL_ZONE[1], SERVICE_ZONE[1], PASSER_GREET_DISTANCE)
+"""Every greeting needs its person between these distances [m]: the zones above (a passer's
+between the social zone's near edge and ``PASSER_GREET_DISTANCE``)."""
+
 MOTION_PREFERENCE = {
     "greet": ("wave", "nod", "bow", "raise_hand"),
     "greet_group": ("wave", "raise_hand", "bow"),
@@ -138,6 +143,8 @@ class ScriptedExpert:
             return 0, []
         now = snap.time
         dist = snap.distances_to_robot()
+        if not ((dist >= NEAREST_OPPORTUNITY) & (dist <= FARTHEST_OPPORTUNITY)).any():
+            return 0, []  # the common case: nobody at a distance any greeting needs
         facing = snap.facing_robot() > FACING_COS
         speed = np.linalg.norm(snap.velocities, axis=1)
         best: tuple[float, int, list[int], str] | None = None
