@@ -36,6 +36,9 @@ from envs.vector import (
     checked_actions,
 )
 
+ORPHAN_CHECK_SECONDS = 1.0
+"""How often an idle worker checks that its parent process still lives [s]."""
+
 _ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
@@ -63,9 +66,11 @@ def _worker(pipe: Connection, shared: dict[str, Any],
 
     Ctrl-C is ignored here: the terminal sends it to the whole process group, and the parent
     alone stops (it closes the workers, or its exit ends these daemonic ones), with one message
-    instead of a traceback from each worker.
+    instead of a traceback from each worker. A worker whose parent died without closing it
+    exits within ``ORPHAN_CHECK_SECONDS``.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
     try:
         full = _views(shared, layout)
         env = LobbyVectorEnv(count, copy=False,
@@ -76,6 +81,11 @@ def _worker(pipe: Connection, shared: dict[str, Any],
         pipe.send(("error", exc))
         return
     while True:
+        # A parent killed outright (SIGTERM, SIGKILL, out of memory) never closes its pipes,
+        # and a forked sibling holds copies of them, so recv() alone would wait forever.
+        while not pipe.poll(ORPHAN_CHECK_SECONDS):
+            if os.getppid() != parent:
+                return
         try:
             cmd, arg = pipe.recv()
         except EOFError:  # the parent is gone

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -161,6 +163,47 @@ def test_bad_actions_and_seeds_are_refused_by_name():
     with pytest.raises(ValueError, match=r"action\[0\]: expected an action id"):
         vec.step(bad)
     assert vector_seeds([None, 4], 2) == [None, 4]
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads process states from /proc")
+def test_workers_exit_when_their_parent_is_killed(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    # A parent that dies without closing its workers (SIGKILL; SIGTERM and running out of
+    # memory are alike): its forked workers must not wait for commands forever.
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import sys, time\n"
+        "from envs.vector_processes import ProcessLobbyVectorEnv\n"
+        "vec = ProcessLobbyVectorEnv(2, processes=2, overrides={'sensor.feature_dim': 16})\n"
+        "print(' '.join(str(p.pid) for p in vec.worker_processes), flush=True)\n"
+        "time.sleep(600)\n")
+    root = Path(__file__).resolve().parents[2]
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                              env={**os.environ, "PYTHONPATH": str(root)})
+    workers = [int(p) for p in parent.stdout.readline().split()]
+    assert len(workers) == 2
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+
+    def alive(pid: int) -> bool:
+        try:
+            with open(f"/proc/{pid}/status") as f:
+                return "zombie" not in f.read()
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 20
+    while any(alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = [p for p in workers if alive(p)]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"workers {left} outlived their parent"
 
 
 def test_a_worker_error_reaches_the_caller_as_raised():
