@@ -362,7 +362,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
                  command=_command_line(args), ray=args.ray, envs_per_actor=args.envs_per_actor,
                  tensorboard=args.tensorboard, vec_env=args.vec_env,
                  val_every=args.val_every, val_episodes=args.val_episodes,
-                 kl_coef=args.kl_coef, kl_target=args.kl_target,
+                 kl_coef=args.kl_coef, kl_target=args.kl_target, kl_coef_min=args.kl_coef_min,
                  keep_checkpoints=args.keep_checkpoints)
     print(f"{args.out}: {m['steps']} steps in {m['wall_seconds']:.0f} s "
           f"({m['steps_per_second']:.1f} steps/s)")
@@ -639,6 +639,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kl-target", type=_positive_float, default=None,
                    help="adapt --kl-coef toward this KL to the BC start, in nats (default: "
                         "fixed coefficient)")
+    p.add_argument("--kl-coef-min", type=float, default=0.0,
+                   help="with --kl-target: halve the coefficient no lower than this (default 0, "
+                        "PPO's rule, which has no floor)")
     p.add_argument("--n-steps", type=int, default=256, help="PPO rollout length per env")
     p.add_argument("--lr", type=_positive_float, default=1e-4, help="PPO learning rate")
     p.add_argument("--temperature", type=_positive_float, default=0.5,

@@ -165,7 +165,8 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
              gae_lambda: float = 0.9, overwrite: bool = False, ray: str | None = None,
              envs_per_actor: int = 1, tensorboard: bool = False,
              vec_env: str = "native", val_every: int = 0, val_episodes: int = 32,
-             kl_coef: float = 0.0, kl_target: float | None = None) -> dict[str, Any]:
+             kl_coef: float = 0.0, kl_target: float | None = None,
+             kl_coef_min: float = 0.0) -> dict[str, Any]:
     """PPO fine-tuning from a BC run; returns the manifest (see the module docstring).
 
     The policy acts at the BC run's operating point H (its max-F1 threshold on validation
@@ -191,8 +192,8 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     ``keep_checkpoints`` stay (0: all; :class:`policies.train.ppo_callbacks.RollingCheckpoint`).
 
     ``kl_coef`` > 0 adds a KL penalty to the BC start after each rollout, beside (or, with
-    ``bc_coef=0``, instead of) the BC term; ``kl_target`` (nats) adapts its coefficient
-    (:class:`policies.train.ppo_callbacks.KLAnchor`).
+    ``bc_coef=0``, instead of) the BC term; ``kl_target`` (nats) adapts its coefficient,
+    halving it no lower than ``kl_coef_min`` (:class:`policies.train.ppo_callbacks.KLAnchor`).
     """
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import Logger, make_output_format
@@ -230,7 +231,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     # here, not 0.5 (the policy would act at a threshold nobody chose).
     threshold = operating_threshold(bc_run, scenario, manifest=bc_manifest)
     kl_anchor = KLAnchor(kl_coef, out / "bc_init.pt", kl_target,  # validates before the claim
-                         state=out / KL_STATE_FILE)
+                         state=out / KL_STATE_FILE, min_coef=kl_coef_min)
     check_run_folder(out, resume=resume, overwrite=overwrite)
     claim_run_folder(out, overwrite=overwrite, command=command)
     init = out / "bc_init.pt"
@@ -316,7 +317,8 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
                      else {"ray": None, "vec_env": vec_env}),
         "ppo": {"n_steps": n_steps, "batch_size": batch_size, "n_epochs": n_epochs, "lr": lr,
                 "ent_coef": ent_coef, "clip_range": clip_range, "bc_coef": bc_coef,
-                "kl_coef": kl_coef, "kl_target": kl_target, "kl_coef_final": kl_anchor.coef,
+                "kl_coef": kl_coef, "kl_target": kl_target, "kl_coef_min": kl_coef_min,
+                "kl_coef_final": kl_anchor.coef,
                 "trigger_temperature": trigger_temperature, "action_sampling": action_sampling,
                 "trainable": trainable, "gamma": gamma, "gae_lambda": gae_lambda},
         "trigger_threshold": threshold,

@@ -125,12 +125,18 @@ class BCAnchor(BaseCallback):
             policy.optimizer.step()
 
 
-def adapted_kl_coef(coef: float, kl: float, target: float) -> float:
-    """PPO's adaptive-KL rule: x2 above 1.5 x ``target`` nats, /2 below ``target`` / 1.5."""
+def adapted_kl_coef(coef: float, kl: float, target: float, floor: float = 0.0) -> float:
+    """PPO's adaptive-KL rule: x2 above 1.5 x ``target`` nats, /2 below ``target`` / 1.5.
+
+    The halving stops at ``floor``. PPO's rule has none, and a policy that stays far below the
+    target for a long run halves the coefficient to nothing (0.1 became 2e-76 over 260 rollouts
+    in docs/user_study.md): should the policy then move, ~250 doublings would pass before the
+    penalty held it again. A floor keeps it one doubling per rollout from mattering.
+    """
     if kl > 1.5 * target:
         return coef * 2.0
     if kl < target / 1.5:
-        return coef / 2.0
+        return max(coef / 2.0, floor)
     return coef
 
 
@@ -146,6 +152,7 @@ class KLAnchor(BaseCallback):
 
     With ``target`` (nats) the coefficient adapts as in PPO's adaptive-KL variant (Schulman et
     al. 2017, eq. 8): measured KL above 1.5 x target doubles it, below target / 1.5 halves it.
+    ``min_coef`` is a floor for the halving (:func:`adapted_kl_coef`; 0: PPO's rule, none).
     Logs ``train/kl_to_bc`` (the rollout's mean KL before the steps) and ``train/kl_coef``.
     ``coef=0`` disables it.
 
@@ -157,12 +164,16 @@ class KLAnchor(BaseCallback):
 
     def __init__(self, coef: float, reference: str | os.PathLike[str], target: float | None = None,
                  steps: int = 2, batch_size: int = 64,
-                 state: str | os.PathLike[str] | None = None):
+                 state: str | os.PathLike[str] | None = None, min_coef: float = 0.0):
         super().__init__()
         if coef < 0:
             raise ValueError(f"kl_coef: expected >= 0, got {coef}")
         if target is not None and target <= 0:
             raise ValueError(f"kl_target: expected > 0 nats (or none), got {target}")
+        if not 0 <= min_coef <= coef:
+            raise ValueError(f"kl_coef_min: expected between 0 and kl_coef ({coef}), got "
+                             f"{min_coef}")
+        self.min_coef = float(min_coef)
         self.coef, self.target, self.steps, self.batch_size = float(coef), target, steps, batch_size
         self.reference_path = reference
         self.last_kl: float | None = None
@@ -184,8 +195,8 @@ class KLAnchor(BaseCallback):
                                  f"kl coefficient], ...]}} ({e})") from None
             # Entries at or after the checkpoint belong to rollouts this run collects again.
             self.history = [h for h in history if h[0] < self.num_timesteps]
-            if self.history:
-                self.coef = self.history[-1][1]
+            if self.history:  # a floor given on resume lifts a coefficient halved below it
+                self.coef = max(self.history[-1][1], self.min_coef)
 
     def _on_step(self) -> bool:
         return True
@@ -211,7 +222,7 @@ class KLAnchor(BaseCallback):
         self.logger.record("train/kl_to_bc", self.last_kl)
         self.logger.record("train/kl_coef", self.coef)
         if self.target is not None:
-            self.coef = adapted_kl_coef(self.coef, self.last_kl, self.target)
+            self.coef = adapted_kl_coef(self.coef, self.last_kl, self.target, self.min_coef)
             self.history.append([int(self.num_timesteps), self.coef])
             if self.state_path is not None:
                 save_json(self.state_path, {"history": self.history})

@@ -531,6 +531,12 @@ def test_adaptive_kl_coefficient_follows_ppos_rule():
     assert adapted_kl_coef(0.1, 0.031, 0.02) == pytest.approx(0.2)
     assert adapted_kl_coef(0.1, 0.012, 0.02) == pytest.approx(0.05)
     assert adapted_kl_coef(0.1, 0.02, 0.02) == pytest.approx(0.1)
+    # The floor stops the halving, not the doubling.
+    assert adapted_kl_coef(0.01, 0.0, 0.02, floor=0.008) == pytest.approx(0.008)
+    assert adapted_kl_coef(0.008, 0.0, 0.02, floor=0.008) == pytest.approx(0.008)
+    assert adapted_kl_coef(0.008, 0.05, 0.02, floor=0.008) == pytest.approx(0.016)
+    with pytest.raises(ValueError, match="kl_coef_min"):
+        KLAnchor(0.1, "bc.pt", target=0.02, min_coef=0.2)
     with pytest.raises(ValueError, match="kl_target"):
         KLAnchor(0.1, "bc.pt", target=0.0)
     with pytest.raises(ValueError, match="kl_coef"):
@@ -580,6 +586,22 @@ def test_a_resumed_finetune_continues_its_progress_log_and_kl_coefficient(tiny_b
     assert coefs[:2] == [pytest.approx(0.5), pytest.approx(0.25)]
     assert coefs[2] == pytest.approx(0.25)
     assert m["steps"] == 128
+
+
+def test_a_kl_floor_given_on_resume_lifts_a_coefficient_halved_below_it(tiny_bc_run, tmp_path):
+    import json
+
+    from policies.train.ppo_callbacks import KLAnchor
+
+    state = tmp_path / "kl_coef.json"
+    state.write_text(json.dumps({"history": [[32, 0.05], [64, 1e-9], [96, 5e-10]]}))
+    for floor, expected in ((0.0, 1e-9), (0.01, 0.01)):
+        anchor = KLAnchor(0.1, tiny_bc_run / "best.pt", target=0.05, state=state,
+                          min_coef=floor)
+        anchor.num_timesteps = 96  # resumed from the 96-step checkpoint: its entry is redone
+        anchor._on_training_start()
+        assert anchor.coef == pytest.approx(expected)
+        assert anchor.history == [[32, 0.05], [64, 1e-9]]
 
 
 def test_continued_csv_keeps_rows_up_to_the_checkpoint_and_refuses_a_foreign_file(tmp_path):
