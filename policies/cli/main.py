@@ -354,6 +354,9 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     if args.keep_checkpoints < 0:
         raise CliError(f"--keep-checkpoints: expected a number >= 0 (0: keep all), "
                        f"got {args.keep_checkpoints}")
+    if not 0 <= args.kl_coef_min <= max(args.kl_coef, 0.0):
+        raise CliError(f"--kl-coef-min: expected between 0 and --kl-coef ({args.kl_coef}), "
+                       f"got {args.kl_coef_min}")
     m = finetune(args.run, args.scenario, args.steps, args.envs, args.out, seed=args.seed,
                  overrides=_overrides(args.set), bc_coef=args.bc_coef, n_steps=args.n_steps,
                  lr=args.lr, resume=args.resume, trigger_temperature=args.temperature,
@@ -375,10 +378,12 @@ def cmd_evaluate_online(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise CliError(f"--episodes: expected at least 1, got {args.episodes}")
+    if args.workers < 1:
+        raise CliError(f"--workers: expected at least 1, got {args.workers}")
     _, table = evaluate_online(args.policy, args.scenario, args.episodes, args.seed,
                                out_dir=args.out, overrides=_overrides(args.set),
                                threshold=args.threshold, command=_command_line(args),
-                               ray=args.ray)
+                               ray=args.ray, workers=args.workers)
     print(table)
     if args.out:
         print(f"\nwritten: {args.out}/online.md, online.png, online.json, manifest.json")
@@ -689,6 +694,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None,
                    help="directory for online.md / .png / .json and manifest.json "
                         "(default: none, print the table only)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes, one episode each at a time (the results do not depend on it)")
     _ray_arg(p, "one task per episode")
 
     p = _command(sub, "table1", cmd_table1, "the paper's Table I, regenerated in simulation")
