@@ -154,3 +154,19 @@ def test_paired_table_compares_each_policy_with_the_first_on_the_same_seeds():
     assert lines[3].split("|")[3].strip() == "+0.00 (p = 1.000)"
     with pytest.raises(ValueError, match="'ppo' and 'bc' ran on different episode seeds"):
         paired_table({"bc": base, "ppo": eps([1.0] * 6, [1] * 6, seeds=(7, 8, 9, 10, 11, 12))})
+
+
+def test_evaluate_online_over_two_processes_equals_one(tiny_bc_run, tmp_path):
+    import json
+
+    from policies.cli.main import main
+
+    small = ["--set", "sensor.feature_dim=16", "--set", "episode.seconds=10"]
+    common = ["evaluate-online", "--policy", "random", str(tiny_bc_run), "--episodes", "3",
+              "--seed", "900", *small]
+    assert main([*common, "--out", str(tmp_path / "one")]) == 0
+    assert main([*common, "--out", str(tmp_path / "two"), "--workers", "2"]) == 0
+    one, two = (json.loads((tmp_path / d / "online.json").read_text()) for d in ("one", "two"))
+    assert one == two and [e["seed"] for e in two["episodes"]["random"]] == [900, 901, 902]
+    # The policies acted differently, so the equality is not two copies of one episode.
+    assert two["episodes"]["random"] != two["episodes"][str(tiny_bc_run)]
