@@ -199,7 +199,12 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     from stable_baselines3.common.logger import Logger, make_output_format
     from stable_baselines3.common.utils import set_random_seed
 
-    from policies.train.online_validation import BEST_FILE, VALIDATION_SEED, OnlineValidation
+    from policies.train.online_validation import (
+        BEST_FILE,
+        VALIDATION_SEED,
+        OnlineValidation,
+        late_drop,
+    )
     from policies.train.ppo_callbacks import BCAnchor, KLAnchor, PhaseThreads, RolloutMix
     from policies.train.ppo_policy import (
         IndexedRolloutBuffer,
@@ -328,6 +333,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
             "best_reward": validation.best,
             "best_steps": max(validation.history, key=lambda h: h["reward"])["steps"],
             "evaluations": len(validation.history),
+            "late_drop": late_drop(validation.history),
             "selected": "tfvt_finetuned.pt is best_val.zip's model; tfvt_last.pt the last"},
         "wall_seconds": wall, "steps_per_second": (model.num_timesteps - done_before) / wall
         if wall > 0 else None, "lobby_sim_version": __version__,

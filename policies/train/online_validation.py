@@ -41,6 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from envs.vector import LobbyVectorEnv
 from lobby_sim.atomic_write import atomic_path, save_figure, save_json
 from lobby_sim.reactive import ReactivePolicy
+from policies.common.stats import mean_ci
 
 VALIDATION_SEED = 600_000
 """First seed of the validation episodes (training, test and study ranges lie elsewhere)."""
@@ -68,8 +69,9 @@ def score_episodes(vec: LobbyVectorEnv, act, seed: int) -> dict[str, float]:
         seed: the first episode's seed.
 
     Returns:
-        ``reward`` (mean episode reward), ``success``, ``annoyance`` and ``trigger_rate``
-        (NaN where nothing was there to count).
+        ``reward`` (mean episode reward) with ``reward_ci95`` (its 95% interval's half-width,
+        normal approximation over the episodes), ``success``, ``annoyance`` and
+        ``trigger_rate`` (NaN where nothing was there to count).
     """
     obs, info = vec.reset(seed=seed)
     steps = vec.episode_steps
@@ -88,7 +90,8 @@ def score_episodes(vec: LobbyVectorEnv, act, seed: int) -> dict[str, float]:
     def ratio(a: int, b: int) -> float:
         return a / b if b else math.nan
 
-    return {"reward": float(reward.mean()), "success": ratio(engaged, len(receptive)),
+    mean, low, _ = mean_ci(reward)
+    return {"reward": mean, "reward_ci95": mean - low, "success": ratio(engaged, len(receptive)),
             "annoyance": ratio(annoyed, responses),
             "trigger_rate": started / (steps * vec.num_envs)}
 
@@ -122,6 +125,34 @@ def lineage_of(evaluations: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [e for e in evaluations if not e.get("abandoned")]
 
 
+def late_drop(evaluations: list[dict[str, Any]], half_width: float | None = None
+              ) -> dict[str, Any]:
+    """Did validation reward fall, late in the run, by more than its noise below its best?
+
+    Issue #18's no-collapse check: over the last half of the run's env-steps, the lowest
+    validation reward is compared with the best of the whole run (both over the run's lineage,
+    :func:`lineage_of`). ``half_width`` is the best evaluation's 95% half-width
+    (``reward_ci95``) unless given (runs from before it was recorded).
+
+    Returns:
+        ``best``/``best_steps``, ``lowest_late``/``lowest_late_steps``, ``half_width``,
+        ``drop`` (best - lowest late, reward units) and ``held`` (drop <= half width).
+    """
+    lineage = lineage_of(evaluations)
+    if not lineage:
+        raise ValueError("late_drop: expected at least one validation")
+    best = max(lineage, key=lambda e: e["reward"])
+    end = max(e["steps"] for e in lineage)
+    late = [e for e in lineage if e["steps"] >= end / 2]
+    lowest = min(late, key=lambda e: e["reward"])
+    if half_width is None:
+        half_width = best.get("reward_ci95", math.nan)
+    drop = best["reward"] - lowest["reward"]
+    return {"best": best["reward"], "best_steps": best["steps"],
+            "lowest_late": lowest["reward"], "lowest_late_steps": lowest["steps"],
+            "half_width": half_width, "drop": drop, "held": bool(drop <= half_width)}
+
+
 def plot_curve(evaluations: list[dict[str, float]], references: dict[str, dict[str, float]],
                path: Path) -> None:
     """Reward, success and annoyance against env-steps, with BC start, reactive and expert.
@@ -140,6 +171,9 @@ def plot_curve(evaluations: list[dict[str, float]], references: dict[str, dict[s
     styles = {"BC start": ":", "reactive": "--", "expert": "-."}
     for ax, key in zip(axes, ("reward", "success", "annoyance")):
         ax.plot(steps, [e[key] for e in evaluations], "o-", color="C0", label="PPO")
+        if key == "reward" and all("reward_ci95" in e for e in evaluations):
+            ax.errorbar(steps, [e[key] for e in evaluations], color="C0", fmt="none",
+                        yerr=[e["reward_ci95"] for e in evaluations], capsize=2, alpha=0.6)
         for k, (name, ref) in enumerate(lines.items()):
             ax.axhline(ref[key], linestyle=styles[name], color=f"C{k + 1}", label=name)
         ax.set_xlabel("env-steps")

@@ -417,7 +417,7 @@ def test_online_validation_keeps_the_best_policy_and_logs_what_rollouts_did(tiny
 
     from envs.vector import LobbyVectorEnv
     from policies.train.finetune import finetune
-    from policies.train.online_validation import VALIDATION_SEED, score_episodes
+    from policies.train.online_validation import VALIDATION_SEED, late_drop, score_episodes
 
     out = tmp_path / "ft_val"
     m = finetune(tiny_bc_run, "a_lobby", 96, 1, out, overrides=SMALL, n_steps=32,
@@ -436,6 +436,8 @@ def test_online_validation_keeps_the_best_policy_and_logs_what_rollouts_did(tiny
     assert m["validation"]["best_reward"] == best["reward"]
     assert m["validation"]["best_steps"] == best["steps"]
     assert m["validation"]["first_seed"] == VALIDATION_SEED
+    assert m["validation"]["late_drop"] == late_drop(history)
+    assert all(h["reward_ci95"] > 0 for h in history)  # 2 episodes: a spread is known
     # The run's model is the selected one; the last is kept beside it.
     best_tfvt = TFVT.from_checkpoint(out / "tfvt_finetuned.pt").state_dict()
     best_ppo = PPO.load(out / "best_val.zip", device="cpu").policy.tfvt.state_dict()
@@ -454,6 +456,24 @@ def test_online_validation_keeps_the_best_policy_and_logs_what_rollouts_did(tiny
             "rollout/category_greet", "val_ref/expert_reward"} <= keys
     rates = [float(r["rollout/trigger_rate"]) for r in rows if r["rollout/trigger_rate"]]
     assert rates and all(0.0 <= x <= 1.0 for x in rates)
+
+
+def test_late_drop_compares_the_late_lowest_with_the_best_within_its_noise():
+    from policies.train.online_validation import late_drop
+
+    def ev(steps, reward, ci=0.3, **extra):
+        return {"steps": steps, "reward": reward, "reward_ci95": ci, **extra}
+
+    history = [ev(0, 1.0), ev(100, 1.5, ci=0.4), ev(200, 1.2), ev(300, 1.0), ev(400, 1.3)]
+    d = late_drop(history)
+    # The last half is steps >= 200; the best (1.5 at 100) lies before it and still counts.
+    assert (d["best_steps"], d["lowest_late_steps"]) == (100, 300)
+    assert d["drop"] == pytest.approx(0.5) and d["half_width"] == 0.4 and not d["held"]
+    assert late_drop(history, half_width=0.6)["held"]
+    # An evaluation a resume abandoned is not part of the run's curve.
+    assert late_drop([*history[:3], ev(300, 1.0, abandoned=True), ev(400, 1.3)])["held"]
+    with pytest.raises(ValueError, match="late_drop"):
+        late_drop([])
 
 
 def test_the_reference_policies_score_as_expected_on_validation_episodes():
