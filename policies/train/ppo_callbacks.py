@@ -129,9 +129,9 @@ def adapted_kl_coef(coef: float, kl: float, target: float, floor: float = 0.0) -
     """PPO's adaptive-KL rule: x2 above 1.5 x ``target`` nats, /2 below ``target`` / 1.5.
 
     The halving stops at ``floor``. PPO's rule has none, and a policy that stays far below the
-    target for a long run halves the coefficient to nothing (0.1 became 2e-76 over 260 rollouts
-    in docs/user_study.md): should the policy then move, ~250 doublings would pass before the
-    penalty held it again. A floor keeps it one doubling per rollout from mattering.
+    target for a long run halves the coefficient to nothing (0.1 became 2e-135 over 489
+    rollouts in docs/user_study.md): should the policy then move, ~440 doublings, one per
+    rollout, would pass before the penalty held it again. From a floor, a few do.
     """
     if kl > 1.5 * target:
         return coef * 2.0
