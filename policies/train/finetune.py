@@ -331,7 +331,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
         "validation": None if validation is None else {
             "every": val_every, "episodes": val_episodes, "first_seed": VALIDATION_SEED,
             "best_reward": validation.best,
-            "best_steps": max(validation.history, key=lambda h: h["reward"])["steps"],
+            "best_steps": validation.best_evaluation["steps"],
             "evaluations": len(validation.history),
             "late_drop": late_drop(validation.history),
             "selected": "tfvt_finetuned.pt is best_val.zip's model; tfvt_last.pt the last"},

@@ -209,16 +209,29 @@ class OnlineValidation(BaseCallback):
         self.env_kwargs = dict(env_kwargs)
         self.history: list[dict[str, float]] = []
         self.references: dict[str, dict[str, float]] = {}
-        self.best: float = -math.inf
         self._next = 0
         self._vec: LobbyVectorEnv | None = None
+
+    @property
+    def best_evaluation(self) -> dict[str, Any] | None:
+        """The evaluation of the best reward so far; None before the first.
+
+        The first of equals wins, and abandoned evaluations count (``best_val.zip`` may hold
+        their policy).
+        """
+        return max(self.history, key=lambda h: h["reward"], default=None)
+
+    @property
+    def best(self) -> float:
+        """The best validation reward so far (-inf before the first)."""
+        best = self.best_evaluation
+        return -math.inf if best is None else best["reward"]
 
     def _on_training_start(self) -> None:
         path = self.out / HISTORY_FILE
         if path.is_file():  # a resumed run keeps its earlier validations and best
             saved = json.loads(path.read_text())
             self.history, self.references = saved["evaluations"], saved["references"]
-            self.best = max((h["reward"] for h in self.history), default=-math.inf)
             # Resumed from a checkpoint of S env-steps, the run redoes what came after it. SB3
             # saves that checkpoint during the rollout ending at S, before its update, and this
             # callback scored the updated policy at S: so the evaluations at S and after are
@@ -264,13 +277,13 @@ class OnlineValidation(BaseCallback):
         finally:
             policy.set_training_mode(was_training)
         scores["steps"] = int(self.num_timesteps)
+        is_best = scores["reward"] > self.best
         self.history.append(scores)
         for k in SCORES:
             self.logger.record(f"val/{k}", scores[k])
             for name, ref in self.references.items():  # flat lines beside the curve
                 self.logger.record(f"val_ref/{name}_{k}", ref[k])
-        if scores["reward"] > self.best:
-            self.best = scores["reward"]
+        if is_best:
             with atomic_path(self.out / BEST_FILE) as tmp:
                 self.model.save(tmp)
         save_json(self.out / HISTORY_FILE, {"first_seed": self.seed, "episodes": self.episodes,
@@ -281,6 +294,6 @@ class OnlineValidation(BaseCallback):
         if self.report:
             from tqdm import tqdm
 
-            best = max(self.history, key=lambda h: h["reward"])  # abandoned ones too
-            tqdm.write(report_line(scores, best, self.references["expert"]), file=sys.stderr)
+            tqdm.write(report_line(scores, self.best_evaluation, self.references["expert"]),
+                       file=sys.stderr)
         return scores
