@@ -164,18 +164,27 @@ class ProcessExecutor(SerialExecutor):
             return
         import multiprocessing as mp
 
-        # The workers ignore Ctrl-C: the terminal sends SIGINT to the whole process group, and
-        # the main process alone reports it (one line, exit 130); its exit ends the pool.
+        # The workers leave Ctrl-C to the main process (leave_stops_to_parent); its exit ends
+        # the pool.
         with mp.get_context("spawn").Pool(min(self.workers, len(items)),
-                                          initializer=_ignore_sigint) as pool:
+                                          initializer=leave_stops_to_parent) as pool:
             yield from pool.imap_unordered(fn, items)
 
 
-def _ignore_sigint() -> None:
-    """Pool initializer: leave Ctrl-C to the main process."""
+def leave_stops_to_parent() -> None:
+    """How a worker process takes the signals that stop a job: call first thing in the worker.
+
+    Ctrl-C is ignored: the terminal sends SIGINT to the whole process group, and the main
+    process alone stops, says in one line what was kept, and closes its workers (or its exit
+    ends them), instead of a traceback from each worker. SIGTERM keeps (or, in a forked
+    worker, gets back) its default, ending the worker at once: it is what a parent uses to
+    stop its workers (``Pool.terminate``), and a forked worker would otherwise inherit the
+    command line's handler (:func:`policies.cli.main.main`) and raise in its loop.
+    """
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 class RayExecutor(SerialExecutor):

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import signal
 from collections.abc import Sequence
 from multiprocessing.connection import Connection
 from typing import Any
@@ -26,6 +25,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
+from envs.executors import leave_stops_to_parent
 from envs.lobby_env import LobbyGreetingEnv
 from envs.vector import (
     LobbyVectorEnv,
@@ -66,10 +66,11 @@ def _worker(pipe: Connection, shared: dict[str, Any],
 
     Ctrl-C is ignored here: the terminal sends it to the whole process group, and the parent
     alone stops (it closes the workers, or its exit ends these daemonic ones), with one message
-    instead of a traceback from each worker. A worker whose parent died without closing it
-    exits within ``ORPHAN_CHECK_SECONDS``.
+    instead of a traceback from each worker. SIGTERM ends the worker at once, never the handler
+    a forked worker would inherit (:func:`envs.executors.leave_stops_to_parent`). A worker
+    whose parent died without closing it exits within ``ORPHAN_CHECK_SECONDS``.
     """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    leave_stops_to_parent()
     parent = os.getppid()
     try:
         full = _views(shared, layout)

@@ -5,8 +5,8 @@ every subcommand can reach what it needs; heavy imports happen inside each comma
 
 Bad input (the project's own input errors, :data:`INPUT_ERRORS`, and a file named on the
 command line that cannot be opened) exits with status 2 and a one-line reason; any other
-exception is a bug and propagates with its traceback. Ctrl-C exits with status 130 and one line
-saying what was kept.
+exception is a bug and propagates with its traceback. Ctrl-C exits with status 130 and SIGTERM
+with 143 (a scheduler's stop, ``kill``), each with one line saying what was kept.
 """
 
 from __future__ import annotations
@@ -15,7 +15,9 @@ import argparse
 import contextlib
 import os
 import re
+import signal
 import sys
+import threading
 from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
@@ -27,6 +29,19 @@ from policies.cli.bench import OPTIONAL as OPTIONAL_BENCHMARKS
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 128 + signal.SIGTERM  # 143, what a shell reports for a SIGTERM-ed process
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that a job stops as on Ctrl-C (cleanly, one line).
+
+    A ``KeyboardInterrupt`` so that every ``finally`` and ``except KeyboardInterrupt`` that
+    closes workers or marks a run INCOMPLETE on Ctrl-C does the same on SIGTERM.
+    """
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated()
 
 
 class CliError(Exception):
@@ -73,7 +88,7 @@ def _one_line(exc: BaseException) -> str:
 
 
 def _interrupted(args: argparse.Namespace) -> str:
-    """The line printed on Ctrl-C: what was kept and how to finish it."""
+    """The line printed on Ctrl-C or SIGTERM: what was kept and how to finish it."""
     out = getattr(args, "out", None)
     if args.command == "generate":
         return (f"interrupted; {out} keeps the finished episodes: run the same command with "
@@ -795,22 +810,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the lobby-sim console script; returns the exit status.
 
     Exit status 2 with one line on stderr for bad input (:func:`_is_input_error`), 130 with one
-    line on Ctrl-C; any other exception propagates with its traceback.
+    line on Ctrl-C, 143 with the same line on SIGTERM (the handler is this call's; the previous
+    one is restored on return); any other exception propagates with its traceback.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     args.argv = argv
+    # Python lets only the main thread set handlers (an embedding caller may run us elsewhere).
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main else None
     try:
         return int(args.func(args) or 0)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as stop:
         _close_progress_bars()
-        print(f"\nlobby-sim {args.command}: {_interrupted(args)}", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        how = " (SIGTERM)" if isinstance(stop, Terminated) else ""
+        print(f"\nlobby-sim {args.command}{how}: {_interrupted(args)}", file=sys.stderr)
+        return EXIT_TERMINATED if isinstance(stop, Terminated) else EXIT_INTERRUPTED
     except Exception as exc:
         if not _is_input_error(exc, argv):
             raise
         print(f"lobby-sim {args.command}: {_one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

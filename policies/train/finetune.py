@@ -22,6 +22,7 @@ on stderr before it starts, and its manifest records both (``steps_requested``, 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import sys
@@ -69,14 +70,14 @@ def _worker_env(**kwargs: Any):
 
     The terminal sends SIGINT to the workers too; ignored there, the main process alone stops
     (one line, exit 130) and its exit ends the daemonic workers, without a traceback from each.
+    SIGTERM ends the worker (:func:`envs.executors.leave_stops_to_parent`).
     """
-    import signal
-
     import gymnasium as gym
 
     import envs  # noqa: F401  (registers the ids in the worker)
+    from envs.executors import leave_stops_to_parent
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    leave_stops_to_parent()
     return gym.make(kwargs.pop("env_id"), render_mode="rgb_array", **kwargs)
 
 
@@ -297,8 +298,14 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
     try:
         model.learn(total_timesteps=max(steps - done_before, 0), callback=callbacks,
                     reset_num_timesteps=latest is None)
-    finally:
-        vec.close()  # the workers (and a Ray cluster this run started) go, also on an error
+    except BaseException:
+        # The workers (and a Ray cluster this run started) go, also on an error. A SIGTERM to
+        # the process group has ended SubprocVecEnv's workers already, and its close() would
+        # replace the stop being raised with a broken pipe.
+        with contextlib.suppress(OSError, EOFError):
+            vec.close()
+        raise
+    vec.close()
     wall = time.perf_counter() - t0
     with atomic_path(out / "policy.zip") as tmp:
         model.save(tmp)

@@ -63,12 +63,14 @@ def test_ray_flag_without_address_means_a_local_cluster(argv):
     assert parser.parse_args([*argv, "--ray", "auto"]).ray == "auto"
 
 
-def test_pool_workers_leave_ctrl_c_to_the_main_process():
+def test_pool_workers_leave_ctrl_c_to_the_main_process_and_end_on_sigterm():
     # The terminal sends SIGINT to every process of the group: the pool's workers ignore it,
-    # so only the main process reports the interrupt (no traceback from each worker).
+    # so only the main process reports the interrupt (no traceback from each worker). SIGTERM
+    # keeps its default: Pool.terminate() stops the workers with it.
     import signal
 
     from envs.executors import ProcessExecutor
 
-    handlers = list(ProcessExecutor(2).imap_unordered(signal.getsignal, [signal.SIGINT] * 2))
-    assert handlers == [signal.SIG_IGN, signal.SIG_IGN]
+    stops = [signal.SIGINT, signal.SIGTERM]
+    handlers = sorted(ProcessExecutor(2).imap_unordered(signal.getsignal, stops))
+    assert handlers == sorted([signal.SIG_IGN, signal.SIG_DFL])

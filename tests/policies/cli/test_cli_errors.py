@@ -1,8 +1,9 @@
-"""The command line's failure modes: input errors, bugs, Ctrl-C; its help and version."""
+"""The command line's failure modes: input errors, bugs, stop signals; its help and version."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import os
 import signal
@@ -61,7 +62,7 @@ def test_only_input_errors_exit_2_others_keep_their_traceback(monkeypatch, tmp_p
 
 
 # ------------------------------------------------------------------------------------------
-# Ctrl-C
+# Ctrl-C and SIGTERM
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -84,7 +85,12 @@ def test_ctrl_c_exits_130_with_one_line_saying_what_was_kept(argv, needle, monke
         assert err == "lobby-sim simulate: interrupted"
 
 
-def test_sigint_during_generate_exits_130_and_resume_finishes_it(tmp_path):
+@pytest.mark.parametrize("signum, status, prefix", [
+    (signal.SIGINT, 130, "lobby-sim generate: "),
+    (signal.SIGTERM, 143, "lobby-sim generate (SIGTERM): "),
+])
+def test_a_stop_signal_to_the_job_during_generate_says_what_was_kept_and_resume_finishes_it(
+        tmp_path, signum, status, prefix):
     out = tmp_path / "data"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONHASHSEED": "0"}
     # Python keeps SIGINT ignored in a child started while its parent ignores it (an earlier
@@ -92,9 +98,11 @@ def test_sigint_during_generate_exits_130_and_resume_finishes_it(tmp_path):
     cmd = [sys.executable, "-c", "import signal, sys; signal.signal(signal.SIGINT, "
            "signal.default_int_handler); from policies.cli.main import main; "
            "sys.exit(main(sys.argv[1:]))", "generate", "--episodes", "40", "--out", str(out),
-           "--set", "sensor.feature_dim=16", "--set", "episode.seconds=20"]
+           "--workers", "2", "--set", "sensor.feature_dim=16", "--set", "episode.seconds=20"]
+    # Its own process group, signalled whole as a terminal (Ctrl-C) or `kill -- -PGID` does:
+    # the two generating workers get the signal too.
     proc = subprocess.Popen(cmd, env=env, cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     shards = out / "shards"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
@@ -102,12 +110,13 @@ def test_sigint_during_generate_exits_130_and_resume_finishes_it(tmp_path):
             break
         time.sleep(0.05)
     assert proc.poll() is None, proc.communicate()
-    proc.send_signal(signal.SIGINT)
+    os.killpg(proc.pid, signum)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    assert proc.returncode == status, err
     assert "Traceback" not in err
     last = err.strip().splitlines()[-1]
-    assert "interrupted" in last and "--resume" in last and str(out) in last
+    assert last.startswith(prefix + "interrupted")
+    assert "--resume" in last and str(out) in last
     kept = [p for p in shards.iterdir() if not p.name.startswith(".")]
     assert kept and not (out / "manifest.json").exists()
     # What was kept is reused: --resume of the same job makes only the missing episodes.
@@ -116,12 +125,27 @@ def test_sigint_during_generate_exits_130_and_resume_finishes_it(tmp_path):
     assert (out / "manifest.json").is_file()
 
 
+def test_main_restores_the_sigterm_handler_it_found(monkeypatch):
+    before = signal.getsignal(signal.SIGTERM)
+    seen = []
+    monkeypatch.setattr(cli, "cmd_simulate", lambda args: seen.append(
+        signal.getsignal(signal.SIGTERM)))
+    assert main(["simulate"]) == 0
+    assert seen == [cli._raise_terminated]  # SIGTERM stops the command as Ctrl-C does
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
 @pytest.mark.parametrize("vec_env", ["native", "subproc"])
-def test_finetune_workers_leave_ctrl_c_to_the_main_process(vec_env):
+def test_finetune_workers_leave_ctrl_c_to_the_main_process_and_end_on_sigterm(vec_env):
     from policies.train.finetune import make_vec
 
-    vec = make_vec("a_lobby", 2, 0, {"sensor.feature_dim": 16, "episode.seconds": 5.0},
-                   vec_env=vec_env)
+    # The handler the command line installs, which forked workers would otherwise inherit.
+    before = signal.signal(signal.SIGTERM, cli._raise_terminated)
+    try:
+        vec = make_vec("a_lobby", 2, 0, {"sensor.feature_dim": 16, "episode.seconds": 5.0},
+                       vec_env=vec_env)
+    finally:
+        signal.signal(signal.SIGTERM, before)
     try:
         vec.reset()
         # SubprocVecEnv's processes, or the native env's (under VecMonitor and the adapter).
@@ -132,8 +156,19 @@ def test_finetune_workers_leave_ctrl_c_to_the_main_process(vec_env):
         time.sleep(0.5)
         assert all(proc.is_alive() for proc in procs)
         assert vec.reset()["features"].shape[0] == 2  # and they still answer
+        # SIGTERM ends a worker at once, by its default action: not by the inherited handler
+        # (which would raise in the worker's loop and exit with status 1 and a traceback).
+        os.kill(procs[0].pid, signal.SIGTERM)
+        procs[0].join(timeout=10)
+        assert procs[0].exitcode == -signal.SIGTERM
     finally:
-        vec.close()
+        if vec_env == "native":
+            vec.close()  # with a dead worker too
+        else:  # SB3's close() meets the dead worker's broken pipe (finetune suppresses it)
+            for proc in procs:
+                proc.terminate()
+            with contextlib.suppress(OSError):
+                vec.close()
 
 
 # ------------------------------------------------------------------------------------------
