@@ -349,6 +349,22 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_probe(args: argparse.Namespace) -> int:
+    """The action head against linear probes on its frozen features, at the expert's greetings."""
+    from lobby_sim.atomic_write import save_text
+    from policies.eval.probe import format_probe, probe_run
+
+    if not 0 < args.test_fraction < 1:
+        raise CliError(f"--test-fraction: expected a fraction in (0, 1), got {args.test_fraction}")
+    _check_bc_run(args.run)
+    res = probe_run(args.run, args.data, args.test_fraction, args.offsets)
+    report = format_probe(res, args.run, args.data)
+    if args.out:
+        save_text(args.out, report)
+    print(report)
+    return 0
+
+
 # ------------------------------------------------------------------------------------------
 # finetune / evaluate-online
 
@@ -639,6 +655,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", required=True,
                    help="a finished train-bc run directory, or `pretrained` (the shipped model)")
     p.add_argument("--data", required=True, help="the test dataset directory")
+
+    p = _command(sub, "probe", cmd_probe,
+                 "does the action head use what its features hold? (linear probes)")
+    p.add_argument("--run", required=True,
+                   help="a finished train-bc run directory, or `pretrained` (the shipped model)")
+    p.add_argument("--data", required=True,
+                   help="a dataset directory (the expert's greetings in it are probed)")
+    p.add_argument("--test-fraction", type=float, default=0.25,
+                   help="the last episodes the probes are scored on (the rest fit them)")
+    p.add_argument("--offsets", type=int, nargs="*", default=[-4, 0, 4],
+                   help="steps from the expert's greeting at which the head is compared")
+    p.add_argument("--out", default=None, help="also write the report to this markdown file")
 
     p = _command(sub, "finetune", cmd_finetune, "PPO fine-tuning from a train-bc run")
     p.add_argument("--run", required=True,
