@@ -27,6 +27,7 @@ import torch
 from envs.dataset import DatasetError, EpisodeDataset
 from lobby_sim.actions import CATEGORIES, ActionLibrary
 from lobby_sim.config import INTENTIONS
+from policies.model.action_groups import ActionGroups, action_groups, category_mass
 from policies.model.tfvt import TFVT
 from policies.train.pretrained import resolve_run
 from policies.train.run_dir import check_complete
@@ -59,20 +60,9 @@ def greetings(ds: EpisodeDataset) -> np.ndarray:
     return out
 
 
-def category_mass(action_logits: torch.Tensor, category_ids: np.ndarray) -> np.ndarray:
-    """(B, C) the action head's probability mass per category (:data:`CATEGORIES` order).
-
-    Args:
-        action_logits: (B, K+1) logits over the library (NULL first).
-        category_ids: (K+1,) category id of each action (NULL = -1, left out).
-    """
-    p = torch.softmax(action_logits.float(), -1).numpy()
-    return np.stack([p[:, category_ids == c].sum(1) for c in range(len(CATEGORIES))], 1)
-
-
 @torch.no_grad()
 def encode_at(model: TFVT, ds: EpisodeDataset, shard_steps: np.ndarray, slots: np.ndarray,
-              category_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              groups: ActionGroups) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The frozen features and the head's category at (shard, step) pairs.
 
     Args:
@@ -80,11 +70,11 @@ def encode_at(model: TFVT, ds: EpisodeDataset, shard_steps: np.ndarray, slots: n
         ds: the dataset the windows are read from.
         shard_steps: (G, 2) shard index and step of each window's latest frame.
         slots: (G,) the slot whose output is returned.
-        category_ids: the library's category id of each action (:func:`category_mass`).
+        groups: the library's action groups (:func:`policies.model.action_groups.action_groups`).
 
     Returns:
         pooled (G, d), the slot output of ``slots`` (G, d), and the action head's
-        per-category mass (G, C).
+        probability mass per category (G, C), in :data:`lobby_sim.actions.CATEGORIES` order.
     """
     model.eval()
     pooled, slot_out, mass = [], [], []
@@ -98,7 +88,8 @@ def encode_at(model: TFVT, ds: EpisodeDataset, shard_steps: np.ndarray, slots: n
         pooled.append(enc.pooled.numpy())
         rows = torch.arange(len(chunk))
         slot_out.append(enc.slot_outputs[rows, torch.as_tensor(slots[lo:lo + BATCH])].numpy())
-        mass.append(category_mass(out.action_logits, category_ids))
+        # As greedy decoding weighs them; the last column (NULL's own id) is left out.
+        mass.append(category_mass(out.action_logits.float(), groups)[:, :len(CATEGORIES)].numpy())
     d = model.config.d_model
     empty = np.zeros((0, d), np.float32)
     return (np.concatenate(pooled) if pooled else empty,
@@ -170,9 +161,10 @@ def probe(model: TFVT, ds: EpisodeDataset, library: ActionLibrary, test_fraction
         raise ValueError(f"test_fraction: expected a fraction in (0, 1), got {test_fraction}")
     rows = greetings(ds)
     category_ids = library.category_ids
+    groups = action_groups(library)
     expert = [np.asarray(sh["expert"])[:, 0] for sh in ds.shards]
     rows[:, 2] = [category_ids[expert[s][t]] for s, t in rows[:, :2]]
-    pooled, slot_out, mass = encode_at(model, ds, rows[:, :2], rows[:, 4], category_ids)
+    pooled, slot_out, mass = encode_at(model, ds, rows[:, :2], rows[:, 4], groups)
     first_test = int(np.ceil(len(ds.shards) * (1 - test_fraction)))
     train = rows[:, 0] < first_test
     test = ~train
@@ -216,7 +208,7 @@ def probe(model: TFVT, ds: EpisodeDataset, library: ActionLibrary, test_fraction
         if k:
             shifted = rows[ok][:, :2] + np.array([0, k])
             pred = encode_at(model, ds, shifted, np.zeros(len(shifted), np.int64),
-                             category_ids)[2].argmax(1)
+                             groups)[2].argmax(1)
         else:
             pred = head[ok]
         every = np.ones(len(pred), bool)

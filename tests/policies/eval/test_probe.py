@@ -9,7 +9,8 @@ import torch
 from envs.dataset import EpisodeDataset
 from lobby_sim.actions import CATEGORIES, default_library
 from policies.cli.main import main
-from policies.eval.probe import category_mass, greetings, linear_probe, probe
+from policies.eval.probe import greetings, linear_probe, probe
+from policies.model.action_groups import action_groups, category_mass
 from policies.model.tfvt import TFVT
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -27,19 +28,6 @@ def test_a_linear_probe_learns_a_linear_rule_and_not_noise():
     noise = rng.integers(0, 2, 400)
     _, test_acc, _ = linear_probe(x, noise, train, 2)
     assert test_acc < 0.7  # chance is 0.5; nothing to find
-
-
-def test_category_mass_sums_each_categorys_actions():
-    lib = default_library()
-    logits = torch.full((2, len(lib)), -30.0)
-    photo = lib.ids_for("photo_pose")[:2].tolist()
-    logits[0, photo] = 5.0  # two photo actions share the mass
-    logits[1, 0] = 5.0  # NULL: belongs to no category
-    mass = category_mass(logits, lib.category_ids)
-    assert mass.shape == (2, len(CATEGORIES))
-    assert mass[0].argmax() == CATEGORIES.index("photo_pose")
-    assert mass[0].sum() == pytest.approx(1.0, abs=1e-6)
-    assert mass[1].sum() == pytest.approx(0.0, abs=1e-6)
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +51,7 @@ def test_greetings_are_the_expert_triggers_at_a_person(run_and_data):
 def test_the_probe_reports_the_heads_greedy_category_at_each_greeting(run_and_data):
     model, ds = run_and_data
     lib = default_library()
+    groups = action_groups(lib)
     res = probe(model, ds, lib, test_fraction=0.5, offsets=(0, 2))
     rows = greetings(ds)
     assert res["greetings"] == len(rows) == sum(res["counts"]["intention"].values())
@@ -76,7 +65,8 @@ def test_the_probe_reports_the_heads_greedy_category_at_each_greeting(run_and_da
             window = ds.window(shard, step + offset, model.config.history)
             with torch.no_grad():
                 out = model({k: torch.as_tensor(v[None]) for k, v in window.items()})
-            seen.append(category_mass(out.action_logits, lib.category_ids)[0].argmax() == expert)
+            mass = category_mass(out.action_logits, groups)[0, :len(CATEGORIES)]  # not NULL
+            seen.append(int(mass.argmax()) == expert)
     assert res["offsets"][0]["all"] == pytest.approx(np.mean(agree))
     assert res["offsets"][2]["greetings"] == len(agree_later)
     assert res["offsets"][2]["all"] == pytest.approx(np.mean(agree_later))
