@@ -40,11 +40,12 @@ FEATURES: tuple[str, ...] = ("pooled o", "target slot", "pooled o + target slot"
 """The probes' inputs, in report order."""
 
 
-def greetings(ds: EpisodeDataset) -> np.ndarray:
+def greetings(ds: EpisodeDataset, library: ActionLibrary) -> np.ndarray:
     """(G, 5) int64 rows ``shard, step, expert category id, target intention id, target slot``.
 
     One row per expert greeting whose first target slot shows a person with an intention
-    (a greeting aimed at a false detection has none and is left out).
+    (a greeting aimed at a false detection has none and is left out); the category is that of
+    the expert's action in ``library`` (:data:`lobby_sim.actions.CATEGORIES` order).
     """
     rows = []
     for si in range(len(ds.shards)):
@@ -55,9 +56,9 @@ def greetings(ds: EpisodeDataset) -> np.ndarray:
                 continue
             intention = ds.slot_truth(si, int(step))["intentions"][slots[0]]
             if intention >= 0:
-                rows.append((si, step, -1, intention, slots[0]))
-    out = np.array(rows, np.int64).reshape(-1, 5)
-    return out
+                rows.append((si, step, library.category_ids[expert[step, 0]], intention,
+                             slots[0]))
+    return np.array(rows, np.int64).reshape(-1, 5)
 
 
 @torch.no_grad()
@@ -159,11 +160,8 @@ def probe(model: TFVT, ds: EpisodeDataset, library: ActionLibrary, test_fraction
     """
     if not 0 < test_fraction < 1:
         raise ValueError(f"test_fraction: expected a fraction in (0, 1), got {test_fraction}")
-    rows = greetings(ds)
-    category_ids = library.category_ids
+    rows = greetings(ds, library)
     groups = action_groups(library)
-    expert = [np.asarray(sh["expert"])[:, 0] for sh in ds.shards]
-    rows[:, 2] = [category_ids[expert[s][t]] for s, t in rows[:, :2]]
     pooled, slot_out, mass = encode_at(model, ds, rows[:, :2], rows[:, 4], groups)
     first_test = int(np.ceil(len(ds.shards) * (1 - test_fraction)))
     train = rows[:, 0] < first_test
@@ -200,7 +198,7 @@ def probe(model: TFVT, ds: EpisodeDataset, library: ActionLibrary, test_fraction
                                    **{f"category_{k}": v for k, v in
                                       by_intention(to_cat, test, cat, intent).items()}}
     # The head alone (no fitting) at other steps: all greetings, train and test episodes.
-    lengths = np.array([len(expert[s]) for s in rows[:, 0]])
+    lengths = np.array([len(ds.shards[s]["expert"]) for s in rows[:, 0]])
     for k in offsets:
         ok = (rows[:, 1] + k >= 0) & (rows[:, 1] + k < lengths)
         if not ok.any():

@@ -39,12 +39,13 @@ def run_and_data(tiny_bc_run):
 
 def test_greetings_are_the_expert_triggers_at_a_person(run_and_data):
     _, ds = run_and_data
-    rows = greetings(ds)
+    rows = greetings(ds, default_library())
     triggers = sum(int((np.asarray(sh["expert"])[:, 0] > 0).sum()) for sh in ds.shards)
     assert 0 < len(rows) <= triggers
-    for shard, step, _, intention, slot in rows:
+    for shard, step, category, intention, slot in rows:
         label = ds.labels(int(shard), int(step))
         assert label["trigger"] == 1 and label["targets"][slot] == 1
+        assert default_library().category_ids[label["action"]] == category >= 0
         assert ds.slot_truth(int(shard), int(step))["intentions"][slot] == intention >= 0
 
 
@@ -53,7 +54,7 @@ def test_the_probe_reports_the_heads_greedy_category_at_each_greeting(run_and_da
     lib = default_library()
     groups = action_groups(lib)
     res = probe(model, ds, lib, test_fraction=0.5, offsets=(0, 2))
-    rows = greetings(ds)
+    rows = greetings(ds, default_library())
     assert res["greetings"] == len(rows) == sum(res["counts"]["intention"].values())
     # The head's choice, recomputed here window by window from the model's own forward.
     agree, agree_later = [], []
