@@ -88,8 +88,6 @@ def dagger(data: list[str], out: str | os.PathLike[str], rounds: int, scenario: 
         model = TFVT.from_checkpoint(out / "best.pt").eval()
         # The learner acts as the run would online: at its validation operating point (an
         # error, not 0.5, when there is none) with its own library's categories.
-        # The learner acts as the run would online: at its validation operating point (an
-        # error, not 0.5, when there is none) with its own library's categories.
         threshold = operating_threshold(out, scenario, model)
         rdir = learner_rollouts(model, threshold, run_library(out), out / f"dagger_{r}",
                                 scenario, episodes_per_round, seed + r * episodes_per_round,
