@@ -666,7 +666,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the last episodes the probes are scored on (the rest fit them)")
     p.add_argument("--offsets", type=int, nargs="*", default=[-4, 0, 4],
                    help="steps from the expert's greeting at which the head is compared")
-    p.add_argument("--out", default=None, help="also write the report to this markdown file")
+    p.add_argument("--out", default=None, help="also write the report to this markdown file "
+                                               "(default: none, print it only)")
 
     p = _command(sub, "finetune", cmd_finetune, "PPO fine-tuning from a train-bc run")
     p.add_argument("--run", required=True,
@@ -860,7 +861,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"lobby-sim {args.command}: {_one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     finally:
-        if in_main:
+        if in_main and previous is not None:  # None: a handler not set from Python
             signal.signal(signal.SIGTERM, previous)
 
 

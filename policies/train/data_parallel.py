@@ -26,7 +26,6 @@ import multiprocessing as mp
 import os
 import pickle
 import shutil
-import signal
 import tempfile
 import threading
 import traceback
@@ -37,6 +36,8 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
+
+from envs.executors import leave_stops_to_parent
 
 __all__ = ["Group", "run_parallel", "usable_cores"]
 
@@ -128,8 +129,8 @@ class Group:
 
 def _child(rank: int, world: int, store: str, payload: bytes, errors: Any) -> None:
     """Entry point of a spawned rank: join the group, run ``fn(group, *args)``, leave."""
-    # Ctrl-C is rank 0's to handle (one line, exit 130); it then stops this process.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Ctrl-C is rank 0's to handle (one line); it then stops this process. SIGTERM ends it.
+    leave_stops_to_parent()
     torch.set_num_threads(1)
     try:
         fn, args = pickle.loads(payload)
