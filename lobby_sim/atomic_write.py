@@ -9,6 +9,10 @@ never half of one, and two writers of the same file cannot trample each other's 
 Nothing here imports torch, matplotlib or rerun (the world package must not depend on them):
 the helpers that need them take the object (a figure) or use the torch its caller loaded.
 
+A stop (Ctrl-C, SIGTERM) that comes while a file or folder is being written is held back until
+it is written and renamed (:mod:`lobby_sim.stops`): an exception raised inside numpy's writer
+would come out as an unrelated ``TypeError``.
+
 Example:
     >>> import tempfile, pathlib
     >>> d = pathlib.Path(tempfile.mkdtemp())
@@ -30,6 +34,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from lobby_sim import stops
 
 __all__ = [
     "atomic_dir",
@@ -83,8 +89,9 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_name(path)
     try:
-        yield tmp
-        os.replace(tmp, path)
+        with stops.held():
+            yield tmp
+            os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
@@ -104,10 +111,11 @@ def atomic_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
     tmp = temporary_name(path)
     tmp.mkdir()
     try:
-        yield tmp
-        if path.exists():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
+        with stops.held():
+            yield tmp
+            if path.exists():
+                shutil.rmtree(path)
+            os.replace(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

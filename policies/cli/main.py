@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lobby_sim import stops
 from policies.cli.bench import NAMES as BENCHMARKS
 from policies.cli.bench import OPTIONAL as OPTIONAL_BENCHMARKS
 
@@ -41,7 +42,12 @@ class Terminated(KeyboardInterrupt):
 
 
 def _raise_terminated(signum: int, frame: object) -> None:
-    raise Terminated()
+    stops.stop(Terminated())  # at once, or once the file being written is whole
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    """Ctrl-C as Python's own handler, but held back while a file is being written."""
+    stops.stop(KeyboardInterrupt())
 
 
 class CliError(Exception):
@@ -839,8 +845,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the lobby-sim console script; returns the exit status.
 
     Exit status 2 with one line on stderr for bad input (:func:`_is_input_error`), 130 with one
-    line on Ctrl-C, 143 with the same line on SIGTERM (the handler is this call's; the previous
-    one is restored on return); any other exception propagates with its traceback.
+    line on Ctrl-C, 143 with the same line on SIGTERM (the handlers are this call's; the previous
+    ones are restored on return; both wait for a file being written to be whole, see
+    :mod:`lobby_sim.stops`); any other exception propagates with its traceback.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
@@ -848,6 +855,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Python lets only the main thread set handlers (an embedding caller may run us elsewhere).
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main else None
+    # Ctrl-C's handler is replaced only where it is Python's own: an ignored SIGINT (a job
+    # started in the background) stays ignored, and a caller's handler stays theirs.
+    own_sigint = in_main and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    if own_sigint:
+        signal.signal(signal.SIGINT, _raise_interrupt)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt as stop:
@@ -863,6 +875,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if in_main and previous is not None:  # None: a handler not set from Python
             signal.signal(signal.SIGTERM, previous)
+        if own_sigint:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 if __name__ == "__main__":

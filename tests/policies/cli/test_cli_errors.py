@@ -125,14 +125,43 @@ def test_a_stop_signal_to_the_job_during_generate_says_what_was_kept_and_resume_
     assert (out / "manifest.json").is_file()
 
 
-def test_main_restores_the_sigterm_handler_it_found(monkeypatch):
-    before = signal.getsignal(signal.SIGTERM)
+def test_main_restores_the_handlers_it_found(monkeypatch):
+    before, before_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal
     seen = []
     monkeypatch.setattr(cli, "cmd_simulate", lambda args: seen.append(
-        signal.getsignal(signal.SIGTERM)))
-    assert main(["simulate"]) == 0
-    assert seen == [cli._raise_terminated]  # SIGTERM stops the command as Ctrl-C does
-    assert signal.getsignal(signal.SIGTERM) is before
+        (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT))))
+    try:
+        assert main(["simulate"]) == 0
+        # SIGTERM stops the command as Ctrl-C does; both wait for a file being written.
+        assert seen == [(cli._raise_terminated, cli._raise_interrupt)]
+        assert signal.getsignal(signal.SIGTERM) is before
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        # An ignored Ctrl-C (a job started in the background) stays ignored.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        assert main(["simulate"]) == 0
+        assert seen[-1] == (cli._raise_terminated, signal.SIG_IGN)
+    finally:
+        signal.signal(signal.SIGINT, before_int)
+
+
+def test_ctrl_c_during_a_write_stops_the_command_once_the_file_is_whole(tmp_path, monkeypatch):
+    from lobby_sim.atomic_write import save_text
+
+    before_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    def write_then_more(args):
+        with cli.stops.held():  # as inside a save: the signal arrives mid-write
+            os.kill(os.getpid(), signal.SIGINT)
+            save_text(tmp_path / "kept.txt", "whole\n")
+        raise AssertionError("the stop should have been raised when the write ended")
+
+    monkeypatch.setattr(cli, "cmd_simulate", write_then_more)
+    try:
+        assert main(["simulate"]) == cli.EXIT_INTERRUPTED
+    finally:
+        signal.signal(signal.SIGINT, before_int)
+    assert (tmp_path / "kept.txt").read_text() == "whole\n"
 
 
 @pytest.mark.parametrize("vec_env", ["native", "subproc"])
