@@ -371,6 +371,27 @@ def cmd_probe(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_ppo_summary(args: argparse.Namespace) -> int:
+    """A finetune run's progress.csv in parts: trigger rate, KL to BC, critic, category mix."""
+    from lobby_sim.atomic_write import save_text
+    from policies.eval.ppo_progress import format_summary, summarize
+
+    if args.parts < 1:
+        raise CliError(f"--parts: expected at least 1, got {args.parts}")
+    if not (Path(args.run) / "progress.csv").is_file():
+        raise CliError(f"--run: expected a finetune run folder with a progress.csv, got "
+                       f"{args.run}")
+    try:
+        summary = summarize(args.run, args.parts)
+    except ValueError as exc:  # an empty or foreign CSV: the message names the file
+        raise CliError(str(exc)) from None
+    report = format_summary(summary, args.run)
+    if args.out:
+        save_text(args.out, report)
+    print(report, end="")
+    return 0
+
+
 # ------------------------------------------------------------------------------------------
 # finetune / evaluate-online
 
@@ -672,6 +693,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the last episodes the probes are scored on (the rest fit them)")
     p.add_argument("--offsets", type=int, nargs="*", default=[-4, 0, 4],
                    help="steps from the expert's greeting at which the head is compared")
+    p.add_argument("--out", default=None, help="also write the report to this markdown file "
+                                               "(default: none, print it only)")
+
+    p = _command(sub, "ppo-summary", cmd_ppo_summary,
+                 "a finetune run's progress.csv in parts (drift and collapse signals)")
+    p.add_argument("--run", required=True, help="a finetune run directory (finished or not)")
+    p.add_argument("--parts", type=int, default=4,
+                   help="consecutive, equal parts of the run's updates, each averaged")
     p.add_argument("--out", default=None, help="also write the report to this markdown file "
                                                "(default: none, print it only)")
 
