@@ -198,7 +198,7 @@ def probe(model: TFVT, ds: EpisodeDataset, library: ActionLibrary, test_fraction
                                    **{f"category_{k}": v for k, v in
                                       by_intention(to_cat, test, cat, intent).items()}}
     # The head alone (no fitting) at other steps: all greetings, train and test episodes.
-    lengths = np.array([len(ds.shards[s]["expert"]) for s in rows[:, 0]])
+    lengths = np.array([ds.shards[s].steps for s in rows[:, 0]])
     for k in offsets:
         ok = (rows[:, 1] + k >= 0) & (rows[:, 1] + k < lengths)
         if not ok.any():
