@@ -457,7 +457,8 @@ def cmd_table1(args: argparse.Namespace) -> int:
     from policies.experiments.table1 import run_table1
 
     r = run_table1(args.out, args.scale, seed=args.seed, video=not args.no_video,
-                   command=_command_line(args), ray=args.ray, methods=args.methods)
+                   command=_command_line(args), ray=args.ray, methods=args.methods,
+                   slow_rows=args.slow_rows)
     print(r["text"])
     print(f"written: {args.out}/table1.md, table1.json, manifest.json")
     return 0
@@ -784,9 +785,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the training runs")
     p.add_argument("--no-video", action="store_true", help="skip the video baseline")
     p.add_argument("--methods", nargs="*", default=None, metavar="METHOD",
-                   help="only these rows (default: all; names as in the table, e.g. "
-                        "'TFVT-HRI' 'ceiling: privileged state'; none: the video baseline "
-                        "only); a rerun into the same --out reuses the finished ones")
+                   help="only these rows (default: all but the slow ones; names as in the "
+                        "table, e.g. 'TFVT-HRI' 'ceiling: privileged state'; none: the video "
+                        "baseline only); a rerun into the same --out reuses the finished ones")
+    p.add_argument("--slow-rows", action="store_true",
+                   help="also the slow rows (default: off): the ceiling on privileged state "
+                        "(its own datasets; ~12 min at small) and the video baseline's clip "
+                        "chosen again on validation (~20 min at small; without it, the clip "
+                        "chosen earlier)")
     _ray_arg(p, "generate the datasets")
 
     p = _command(sub, "learning-curve", cmd_learning_curve,

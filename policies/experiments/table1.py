@@ -115,6 +115,7 @@ class Scale:
     epochs: int
     video_epochs: int
     video_sweep_epochs: int = 0
+    video_clip: tuple[int, int] = (10, 1)
     feature_dim: int = 512
     workers: int = 2
 
@@ -125,16 +126,23 @@ SCALES = {
                    workers=1),
     # The demo's scale: minutes, to show the pipeline end to end (numbers are noisy).
     "tiny": Scale(train_episodes=10, test_episodes=4, epochs=3, video_epochs=2, feature_dim=128),
-    # About 1 h 45 min on 2 CPU cores (docs/table1_small.md: each row's wall time); the
-    # episodes per lobby from the learning curve (docs/learning_curve.md). The video baseline
-    # trains as many epochs as TFVT, its clip chosen on validation (issue #20: its learning
-    # curve and the choice are in the table).
-    "small": Scale(train_episodes=320, test_episodes=30, epochs=20, video_epochs=20,
-                   video_sweep_epochs=5),
+    # Under an hour on 2 idle CPU cores without the slow rows (docs/table1_small.md: each
+    # row's wall time); the episodes per lobby from the learning curve
+    # (docs/learning_curve.md). 12 epochs: the full model's validation AP was within 0.003 of
+    # its 20-epoch best by epoch 12 (constant learning rate, so the first 12 epochs of a
+    # 20-epoch run). The video baseline trains 20 (its validation AP still rose at 20); its
+    # clip, 5 frames at 64x36 px, was chosen on validation at this scale (2026-12-17), and
+    # ``--slow-rows`` chooses it again.
+    "small": Scale(train_episodes=320, test_episodes=30, epochs=12, video_epochs=20,
+                   video_sweep_epochs=5, video_clip=(5, 1)),
     # Closer to the paper's ~3900 positives; for a GPU machine.
     "paper": Scale(train_episodes=1200, test_episodes=200, epochs=30, video_epochs=30,
                    video_sweep_epochs=5),
 }
+
+SLOW_METHODS = ("ceiling: privileged state",)
+"""Rows left out unless asked for (``slow_rows``, or named in ``methods``): the ceiling needs
+datasets of its own (privileged state) as well as a training; ~12.5 min at ``small``."""
 
 TRAIN_SEED = {"a_lobby": 0, "b_lobby": 100_000}
 TEST_SEED = {"a_lobby": 50_000, "b_lobby": 150_000}
@@ -198,26 +206,38 @@ def _evaluation(run: Path, test: Path, progress: bool) -> dict[str, Any]:
     return evaluate_run(run, test, progress=progress)
 
 
-def feature_kinds(methods: list[str] | None = None, video: bool = True) -> list[str]:
+def default_methods(slow_rows: bool = False) -> list[str]:
+    """The rows a table makes when none are named: all, or all but :data:`SLOW_METHODS`."""
+    return [m for m in METHODS if slow_rows or m not in SLOW_METHODS]
+
+
+def feature_kinds(methods: list[str] | None = None, video: bool = True,
+                  slow_rows: bool = False) -> list[str]:
     """The dataset kinds (:data:`envs.dataset.FEATURE_KINDS`) ``methods`` and the video need."""
     kinds = {METHODS[m].get("features", "tokens")
-             for m in (METHODS if methods is None else methods)}
+             for m in (default_methods(slow_rows) if methods is None else methods)}
     if video:
         kinds.add("tokens")  # the video is stored with the token datasets
     return [k for k in FEATURE_KINDS if k in kinds]
 
 
-def stage_count(methods: list[str] | None = None, video: bool = True) -> int:
+def stage_count(methods: list[str] | None = None, video: bool = True,
+                slow_rows: bool = False) -> int:
     """How many times :func:`run_table1` calls its ``on_stage``: datasets, methods, video."""
-    datasets = 2 * len(LOBBIES) * len(feature_kinds(methods, video))
-    return datasets + len(METHODS if methods is None else methods) + int(video)
+    datasets = 2 * len(LOBBIES) * len(feature_kinds(methods, video, slow_rows))
+    return datasets + len(default_methods(slow_rows) if methods is None else methods) + int(video)
 
 
 def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
                progress: bool = True, methods: list[str] | None = None,
                video: bool = True, command: str = "", ray: str | None = None,
-               on_stage: Callable[[str], None] | None = None) -> dict[str, Any]:
+               on_stage: Callable[[str], None] | None = None,
+               slow_rows: bool = False) -> dict[str, Any]:
     """Generate data, train every method, evaluate, and write ``OUT/table1.md``.
+
+    ``methods`` None makes every row but :data:`SLOW_METHODS`; ``slow_rows`` adds them and
+    chooses the video baseline's clip on validation again (else ``Scale.video_clip``, chosen
+    so earlier), about 45 min more at ``small``.
 
     ``on_stage(name)``, if given, is called as each step starts (``generating a_lobby train``,
     ``training and evaluating w/o v``, ...; :func:`stage_count` of them), for one overall
@@ -245,7 +265,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
     unknown = [m for m in methods or [] if m not in METHODS]
     if unknown:
         raise ValueError(f"--methods: unknown {unknown}; expected some of {list(METHODS)}")
-    methods = list(METHODS) if methods is None else list(methods)  # []: the video row only
+    methods = default_methods(slow_rows) if methods is None else list(methods)  # []: video only
     if not methods and not video:
         raise ValueError("--methods: no rows to make (no method given and --no-video)")
     sc = SCALES[scale]
@@ -258,7 +278,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
     # privileged ones: the same seeds, so the same episodes and labels.
     data: dict[str, dict[str, dict[str, Path]]] = {}
     with make_executor(sc.workers, ray) as executor:  # one cluster for all datasets
-        for kind in feature_kinds(methods, video):
+        for kind in feature_kinds(methods, video, slow_rows):
             suffix = "" if kind == "tokens" else f"_{kind}"
             data[kind] = {}
             for lob in LOBBIES:
@@ -304,7 +324,8 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
     if video:
         stage("training and evaluating the video baseline")
         t = time.perf_counter()
-        vrows, vdetails = video_baseline_rows(out, data["tokens"], sc, seed, progress)
+        vrows, vdetails = video_baseline_rows(out, data["tokens"], sc, seed, progress,
+                                              choose=slow_rows)
         timings["video baseline"] = time.perf_counter() - t
         rows = {**vrows, **rows}
         details["R(2+1)D-style"] = vdetails
@@ -330,7 +351,12 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         *([f"The video baseline's clip, chosen on validation ({sc.video_sweep_epochs} epochs "
            "per candidate, max F1 over every step of the validation episodes):", "",
            format_clip_choice(details["R(2+1)D-style"]), ""]
-          if "R(2+1)D-style" in details and sc.video_sweep_epochs > 0 else []),
+          if "R(2+1)D-style" in details and slow_rows and sc.video_sweep_epochs > 0 else []),
+        *([f"The video baseline's clip: {sc.video_clip[0]} frames at 1/{sc.video_clip[1]} of the "
+           "stored resolution, chosen on validation earlier (`Scale.video_clip`; "
+           "`--slow-rows` chooses it again).", ""]
+          if "R(2+1)D-style" in details and not slow_rows and sc.video_sweep_epochs > 0
+          else []),
         "Data (steps / expert triggers): " + "; ".join(
             f"{lob} train {counts[lob]['train']['steps']} / {counts[lob]['train']['positives']},"
             f" test {counts[lob]['test']['steps']} / {counts[lob]['test']['positives']}"
@@ -345,7 +371,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         indent=1, default=float))
     save_json(out / "manifest.json", provenance(
         "table1", command, scale=scale, scale_settings=asdict(sc), seed=seed,
-        methods=methods, video=video,
+        methods=methods, video=video, slow_rows=slow_rows,
         data={kind: {lob: {split: str(d) for split, d in by_lobby[lob].items()}
                      for lob in LOBBIES} for kind, by_lobby in data.items()},
         outputs=["table1.md", "table1.json"], wall_seconds=wall))

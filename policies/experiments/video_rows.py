@@ -60,20 +60,23 @@ def _config(train: EpisodeDataset, clip: tuple[int, int]) -> VideoBaselineConfig
 
 
 def choose_clip(train: EpisodeDataset, tr: list[int], va: list[int], folder: Path,
-                epochs: int, seed: int, progress: bool) -> tuple[tuple[int, int], list[dict]]:
+                epochs: int, seed: int, progress: bool,
+                default: tuple[int, int] = CLIP_CANDIDATES[0],
+                ) -> tuple[tuple[int, int], list[dict]]:
     """The clip (frames, downsampling) of :data:`CLIP_CANDIDATES` with the best validation F1.
 
     Each candidate trains ``epochs`` epochs (into ``folder/h<N>_d<k>``, reused when there) and
     is scored on every step of the validation episodes ``va`` (as the threshold is chosen: the
     test's class balance, not the balanced clips of the training curve); max F1 decides, AP
-    breaks ties. ``epochs`` 0 keeps the default without training anything.
+    breaks ties. ``epochs`` 0 keeps ``default`` (a clip chosen earlier) without training
+    anything.
 
     Returns:
         The chosen clip and one record per candidate (frames, downsample, val F1, val AP,
         training seconds).
     """
     if epochs <= 0:
-        return CLIP_CANDIDATES[0], []
+        return default, []
     records = []
     for clip in CLIP_CANDIDATES:
         run = folder / f"h{clip[0]}_d{clip[1]}"
@@ -107,13 +110,14 @@ def format_clip_choice(details: dict[str, dict[str, Any]]) -> str:
 
 
 def video_baseline_rows(out: Path, data: dict[str, dict[str, Path]], scale, seed: int,
-                        progress: bool) -> tuple[dict, dict]:
+                        progress: bool, choose: bool = True) -> tuple[dict, dict]:
     """Choose the clip, train, threshold and score the video baseline for each lobby.
 
     It is trained per lobby (it sees only its lobby's clips): the clip length and resolution
-    are chosen on validation (:func:`choose_clip`, ``scale.video_sweep_epochs`` each), then the
-    chosen clip trains ``scale.video_epochs``, is thresholded at max F1 on the validation
-    episodes, and scored on the held-out test episodes.
+    are chosen on validation (:func:`choose_clip`, ``scale.video_sweep_epochs`` each; with
+    ``choose`` False the clip chosen earlier, ``scale.video_clip``), then the chosen clip trains
+    ``scale.video_epochs``, is thresholded at max F1 on the validation episodes, and scored on
+    the held-out test episodes.
 
     Returns:
         ``({("R(2+1)D-style", "-"): {lobby: metrics}}, details)``.
@@ -124,7 +128,8 @@ def video_baseline_rows(out: Path, data: dict[str, dict[str, Path]], scale, seed
         train = EpisodeDataset(splits["train"], verify=False)
         tr, va = split_by_seed(train, 0.2, seed)
         clip, candidates = choose_clip(train, tr, va, out / "runs" / f"video_{lob}_clips",
-                                       scale.video_sweep_epochs, seed, progress)
+                                       scale.video_sweep_epochs if choose else 0, seed,
+                                       progress, default=tuple(scale.video_clip))
         run = out / "runs" / _run_name(lob, clip)
         if not (run / "best.pt").is_file():
             train_video_baseline(train, tr, va, run, cfg=_config(train, clip),

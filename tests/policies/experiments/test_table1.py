@@ -8,7 +8,15 @@ import pytest
 
 from envs.dataset import EpisodeDataset
 from lobby_sim.privileged import PRIVILEGED_DIM
-from policies.experiments.table1 import METHODS, feature_kinds, run_table1, stage_count
+from policies.experiments.table1 import (
+    METHODS,
+    SCALES,
+    SLOW_METHODS,
+    default_methods,
+    feature_kinds,
+    run_table1,
+    stage_count,
+)
 
 CEILING = "ceiling: privileged state"
 
@@ -16,13 +24,25 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_each_kind_of_data_is_made_only_when_a_row_needs_it():
-    assert feature_kinds() == ["tokens", "privileged"]
+    # By default the slow ceiling row, and so its privileged datasets, are left out.
+    assert feature_kinds() == ["tokens"]
+    assert feature_kinds(slow_rows=True) == ["tokens", "privileged"]
     assert feature_kinds(["TFVT-HRI"], video=False) == ["tokens"]
     assert feature_kinds([CEILING], video=False) == ["privileged"]
     assert feature_kinds([CEILING], video=True) == ["tokens", "privileged"]
     # 4 datasets per kind, one stage per method, one for the video baseline.
-    assert stage_count() == 8 + len(METHODS) + 1
+    assert stage_count() == 4 + len(METHODS) - len(SLOW_METHODS) + 1
+    assert stage_count(slow_rows=True) == 8 + len(METHODS) + 1
     assert stage_count([CEILING], video=False) == 4 + 1
+
+
+def test_the_default_rows_are_all_but_the_slow_ones_in_the_tables_order():
+    assert CEILING in SLOW_METHODS
+    assert default_methods() == [m for m in METHODS if m not in SLOW_METHODS]
+    assert default_methods(slow_rows=True) == list(METHODS)
+    # small's video clip, chosen on validation once, is a candidate of the choice.
+    from policies.experiments.video_rows import CLIP_CANDIDATES
+    assert SCALES["small"].video_clip in CLIP_CANDIDATES
 
 
 def test_the_ceiling_row_trains_and_tests_on_privileged_state(tmp_path):

@@ -226,6 +226,10 @@ def test_the_clip_is_chosen_on_validation_f1_and_reused(ds, tmp_path):
     from policies.experiments.video_rows import CLIP_CANDIDATES, choose_clip, format_clip_choice
 
     assert choose_clip(ds, TRAIN, VAL, tmp_path / "none", 0, 0, False) == (CLIP_CANDIDATES[0], [])
+    # Without a sweep, the clip chosen earlier is kept and nothing is trained.
+    assert choose_clip(ds, TRAIN, VAL, tmp_path / "none", 0, 0, False, default=(5, 1)) == (
+        (5, 1), [])
+    assert not (tmp_path / "none").exists()
     clip, records = choose_clip(ds, TRAIN, VAL, tmp_path / "clips", 1, 0, False)
     assert [(r["frames"], r["downsample"]) for r in records] == list(CLIP_CANDIDATES)
     f1 = [r["val_f1"] if r["val_f1"] == r["val_f1"] else -1.0 for r in records]
