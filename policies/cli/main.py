@@ -790,8 +790,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "baseline only); a rerun into the same --out reuses the finished ones")
     p.add_argument("--slow-rows", action="store_true",
                    help="also the slow rows (default: off): the ceiling on privileged state "
-                        "(its own datasets; ~12 min at small) and the video baseline's clip "
-                        "chosen again on validation (~20 min at small; without it, the clip "
+                        "(its own datasets; ~8 min at small) and the video baseline's clip "
+                        "chosen again on validation (~15 min at small; without it, the clip "
                         "chosen earlier)")
     _ray_arg(p, "generate the datasets")
 

@@ -142,7 +142,7 @@ SCALES = {
 
 SLOW_METHODS = ("ceiling: privileged state",)
 """Rows left out unless asked for (``slow_rows``, or named in ``methods``): the ceiling needs
-datasets of its own (privileged state) as well as a training; ~12.5 min at ``small``."""
+datasets of its own (privileged state) as well as a training; 7.5 min at ``small`` (2026-12-18)."""
 
 TRAIN_SEED = {"a_lobby": 0, "b_lobby": 100_000}
 TEST_SEED = {"a_lobby": 50_000, "b_lobby": 150_000}
@@ -237,7 +237,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
 
     ``methods`` None makes every row but :data:`SLOW_METHODS`; ``slow_rows`` adds them and
     chooses the video baseline's clip on validation again (else ``Scale.video_clip``, chosen
-    so earlier), about 45 min more at ``small``.
+    so earlier), 24 min more at ``small`` (docs/table1_small.md).
 
     ``on_stage(name)``, if given, is called as each step starts (``generating a_lobby train``,
     ``training and evaluating w/o v``, ...; :func:`stage_count` of them), for one overall
