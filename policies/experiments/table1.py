@@ -206,6 +206,28 @@ def _evaluation(run: Path, test: Path, progress: bool) -> dict[str, Any]:
     return evaluate_run(run, test, progress=progress)
 
 
+def _run_dir(out: Path, method: str) -> Path:
+    """The folder of a method's training run under ``out``."""
+    return out / "runs" / method.replace("/", "").replace(" ", "_").replace(".", "").replace(
+        ":", "")
+
+
+def _check_reusable(out: Path, methods: list[str], sc: Scale) -> None:
+    """Refuse an ``out`` whose finished runs were trained for another number of epochs.
+
+    A rerun reuses finished runs; one made at other settings (an older ``small``, another
+    scale) would enter the table silently.
+    """
+    for method in methods:
+        manifest = _run_dir(out, method) / "manifest.json"
+        if manifest.is_file():
+            epochs = json.loads(manifest.read_text())["bc_config"]["epochs"]
+            if epochs != sc.epochs:
+                raise ValueError(f"--out {out}: its run {manifest.parent.name!r} was trained "
+                                 f"{epochs} epochs, this scale trains {sc.epochs}; use a new "
+                                 "--out")
+
+
 def default_methods(slow_rows: bool = False) -> list[str]:
     """The rows a table makes when none are named: all, or all but :data:`SLOW_METHODS`."""
     return [m for m in METHODS if slow_rows or m not in SLOW_METHODS]
@@ -270,6 +292,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         raise ValueError("--methods: no rows to make (no method given and --no-video)")
     sc = SCALES[scale]
     out = Path(out)
+    _check_reusable(out, methods, sc)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
@@ -301,8 +324,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         spec = METHODS[method]
         kind_data = data[spec.get("features", "tokens")]
         train_dirs = [kind_data[lob]["train"] for lob in LOBBIES]
-        run = out / "runs" / method.replace("/", "").replace(" ", "_").replace(".", "").replace(
-            ":", "")
+        run = _run_dir(out, method)
         stage(f"training and evaluating {method}")
         t = time.perf_counter()
         if not (run / "manifest.json").is_file():

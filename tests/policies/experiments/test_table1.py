@@ -61,6 +61,18 @@ def test_the_ceiling_row_trains_and_tests_on_privileged_state(tmp_path):
     assert manifest["model_config"]["feature_dim"] == PRIVILEGED_DIM
 
 
+def test_a_folder_with_runs_of_other_epochs_is_refused_before_any_work(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    run_table1(tmp_path, "micro", methods=["single-frame TFVT"], video=False)
+    made = sorted(p.name for p in tmp_path.rglob("*"))
+    monkeypatch.setitem(SCALES, "micro", replace(SCALES["micro"], epochs=2))
+    with pytest.raises(ValueError, match=r"run 'single-frame_TFVT' was trained 1 epochs, "
+                                         r"this scale trains 2; use a new --out"):
+        run_table1(tmp_path, "micro", methods=["single-frame TFVT", CEILING], video=False)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == made  # nothing made or changed
+
+
 def test_an_unknown_method_is_named():
     with pytest.raises(ValueError, match=r"--methods: unknown \['TFVT'\]"):
         run_table1("unused", "micro", methods=["TFVT"])
