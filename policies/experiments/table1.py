@@ -30,6 +30,7 @@ from policies.experiments.video_rows import (
     format_curve,
     video_baseline_rows,
 )
+from policies.train.run_manifest import read_manifest
 from policies.train.runs import train_run
 
 LOBBIES = ("a_lobby", "b_lobby")
@@ -219,13 +220,12 @@ def _check_reusable(out: Path, methods: list[str], sc: Scale) -> None:
     scale) would enter the table silently.
     """
     for method in methods:
-        manifest = _run_dir(out, method) / "manifest.json"
-        if manifest.is_file():
-            epochs = json.loads(manifest.read_text())["bc_config"]["epochs"]
+        run = _run_dir(out, method)
+        if (run / "manifest.json").is_file():
+            epochs = read_manifest(run)["bc_config"]["epochs"]
             if epochs != sc.epochs:
-                raise ValueError(f"--out {out}: its run {manifest.parent.name!r} was trained "
-                                 f"{epochs} epochs, this scale trains {sc.epochs}; use a new "
-                                 "--out")
+                raise ValueError(f"--out {out}: its run {run.name!r} was trained {epochs} "
+                                 f"epochs, this scale trains {sc.epochs}; use a new --out")
 
 
 def default_methods(slow_rows: bool = False) -> list[str]:
@@ -301,7 +301,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
     # privileged ones: the same seeds, so the same episodes and labels.
     data: dict[str, dict[str, dict[str, Path]]] = {}
     with make_executor(sc.workers, ray) as executor:  # one cluster for all datasets
-        for kind in feature_kinds(methods, video, slow_rows):
+        for kind in feature_kinds(methods, video):
             suffix = "" if kind == "tokens" else f"_{kind}"
             data[kind] = {}
             for lob in LOBBIES:

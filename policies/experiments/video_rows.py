@@ -129,7 +129,7 @@ def video_baseline_rows(out: Path, data: dict[str, dict[str, Path]], scale, seed
         tr, va = split_by_seed(train, 0.2, seed)
         clip, candidates = choose_clip(train, tr, va, out / "runs" / f"video_{lob}_clips",
                                        scale.video_sweep_epochs if choose else 0, seed,
-                                       progress, default=tuple(scale.video_clip))
+                                       progress, default=scale.video_clip)
         run = out / "runs" / _run_name(lob, clip)
         if not (run / "best.pt").is_file():
             train_video_baseline(train, tr, va, run, cfg=_config(train, clip),
