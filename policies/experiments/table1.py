@@ -213,19 +213,43 @@ def _run_dir(out: Path, method: str) -> Path:
         ":", "")
 
 
-def _check_reusable(out: Path, methods: list[str], sc: Scale) -> None:
-    """Refuse an ``out`` whose finished runs were trained for another number of epochs.
+def _datasets(out: Path, methods: list[str], video: bool, sc: Scale):
+    """Each dataset the table needs: (kind, lobby, split, episodes, first seed, folder)."""
+    for kind in feature_kinds(methods, video):
+        suffix = "" if kind == "tokens" else f"_{kind}"
+        for lob in LOBBIES:
+            for split, n, s0 in (("train", sc.train_episodes, TRAIN_SEED[lob]),
+                                 ("test", sc.test_episodes, TEST_SEED[lob])):
+                yield kind, lob, split, n, s0, out / "data" / f"{lob}_{split}{suffix}"
 
-    A rerun reuses finished runs; one made at other settings (an older ``small``, another
-    scale) would enter the table silently.
+
+def _check_reusable(out: Path, methods: list[str], video: bool, sc: Scale, seed: int) -> None:
+    """Refuse an ``out`` whose finished datasets or runs were made at other settings.
+
+    A rerun reuses finished datasets and runs; one made at other settings (an older
+    ``small``, another scale, another ``--seed``) would enter the table silently.
     """
+    for kind, _, _, n, s0, d in _datasets(out, methods, video, sc):
+        if (d / "manifest.json").is_file():
+            made = EpisodeDataset(d, verify=False).manifest
+            checks = [("episodes", len(made["seeds"]), n), ("first seed", min(made["seeds"]), s0)]
+            if kind == "tokens":  # privileged state has its own width, and no video
+                checks.append(("feature_dim", made["feature_dim"], sc.feature_dim))
+                if video:  # a --no-video table's datasets hold no frames for the video row
+                    checks.append(("video", bool(made.get("video")), True))
+            for key, there, wanted in checks:
+                if there != wanted:
+                    raise ValueError(f"--out {out}: its dataset {d.name!r} has {key} {there}, "
+                                     f"this table asks for {wanted}; use a new --out")
     for method in methods:
         run = _run_dir(out, method)
         if (run / "manifest.json").is_file():
-            epochs = read_manifest(run)["bc_config"]["epochs"]
-            if epochs != sc.epochs:
-                raise ValueError(f"--out {out}: its run {run.name!r} was trained {epochs} "
-                                 f"epochs, this scale trains {sc.epochs}; use a new --out")
+            trained = read_manifest(run)["bc_config"]
+            for key, wanted in (("epochs", sc.epochs), ("seed", seed)):
+                if trained[key] != wanted:
+                    raise ValueError(f"--out {out}: its run {run.name!r} was trained with "
+                                     f"{key} {trained[key]}, this table asks for {wanted}; "
+                                     "use a new --out")
 
 
 def default_methods(slow_rows: bool = False) -> list[str]:
@@ -292,7 +316,7 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         raise ValueError("--methods: no rows to make (no method given and --no-video)")
     sc = SCALES[scale]
     out = Path(out)
-    _check_reusable(out, methods, sc)
+    _check_reusable(out, methods, video, sc, seed)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
@@ -301,23 +325,17 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
     # privileged ones: the same seeds, so the same episodes and labels.
     data: dict[str, dict[str, dict[str, Path]]] = {}
     with make_executor(sc.workers, ray) as executor:  # one cluster for all datasets
-        for kind in feature_kinds(methods, video):
-            suffix = "" if kind == "tokens" else f"_{kind}"
-            data[kind] = {}
-            for lob in LOBBIES:
-                data[kind][lob] = {}
-                for split, n, s0 in (("train", sc.train_episodes, TRAIN_SEED[lob]),
-                                     ("test", sc.test_episodes, TEST_SEED[lob])):
-                    d = out / "data" / f"{lob}_{split}{suffix}"
-                    stage(f"generating {lob} {split}{suffix.replace('_', ' ')}")
-                    t = time.perf_counter()
-                    if not (d / "manifest.json").is_file():
-                        generate(d, lob, n, s0, resume=d.exists(), overrides=over,
-                                 progress=progress, video=video and kind == "tokens",
-                                 executor=executor, command=f"table1 --scale {scale}",
-                                 self_memory=True, features=kind)
-                    timings[f"generate {lob} {split}{suffix}"] = time.perf_counter() - t
-                    data[kind][lob][split] = d
+        for kind, lob, split, n, s0, d in _datasets(out, methods, video, sc):
+            tail = "" if kind == "tokens" else f"_{kind}"
+            stage(f"generating {lob} {split}{tail.replace('_', ' ')}")
+            t = time.perf_counter()
+            if not (d / "manifest.json").is_file():
+                generate(d, lob, n, s0, resume=d.exists(), overrides=over,
+                         progress=progress, video=video and kind == "tokens",
+                         executor=executor, command=f"table1 --scale {scale}",
+                         self_memory=True, features=kind)
+            timings[f"generate {lob} {split}{tail}"] = time.perf_counter() - t
+            data.setdefault(kind, {}).setdefault(lob, {})[split] = d
     rows: dict[tuple[str, str], dict[str, dict[str, float]]] = {}
     details: dict[str, Any] = {}
     for method in methods:
