@@ -34,6 +34,7 @@ from lobby_sim.atomic_write import save_json, save_text
 from policies.common.provenance import provenance
 from policies.eval.offline import evaluate_run
 from policies.eval.online import evaluate_online, markdown_table
+from policies.experiments.reuse import check_dataset, check_run
 from policies.train.pretrained import (
     WEIGHTS_DIR,
     WEIGHTS_NAME,
@@ -71,6 +72,11 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
                     command: str = "") -> dict[str, Any]:
     """Make the pretrained TFVT in ``out`` (see the module docstring); returns its record."""
     out = Path(out)
+    # A rerun reuses finished datasets and the run: refuse ones made with other settings.
+    for lob in LOBBIES:
+        for split, n in (("train", episodes), ("test", test_episodes)):
+            check_dataset(out, out / "data" / f"{lob}_{split}", n, SEEDS[lob][split])
+    check_run(out, out / "run", epochs, seed)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     stamps: dict[str, float] = {}

@@ -25,12 +25,12 @@ from envs.dataset import FEATURE_KINDS, EpisodeDataset, generate
 from lobby_sim.atomic_write import save_json, save_text
 from policies.common.provenance import provenance
 from policies.eval.offline import evaluate_run
+from policies.experiments.reuse import check_dataset, check_run
 from policies.experiments.video_rows import (
     format_clip_choice,
     format_curve,
     video_baseline_rows,
 )
-from policies.train.run_manifest import read_manifest
 from policies.train.runs import train_run
 
 LOBBIES = ("a_lobby", "b_lobby")
@@ -224,32 +224,13 @@ def _datasets(out: Path, methods: list[str], video: bool, sc: Scale):
 
 
 def _check_reusable(out: Path, methods: list[str], video: bool, sc: Scale, seed: int) -> None:
-    """Refuse an ``out`` whose finished datasets or runs were made at other settings.
-
-    A rerun reuses finished datasets and runs; one made at other settings (an older
-    ``small``, another scale, another ``--seed``) would enter the table silently.
-    """
+    """Refuse an ``out`` whose finished datasets or runs were made at other settings."""
     for kind, _, _, n, s0, d in _datasets(out, methods, video, sc):
-        if (d / "manifest.json").is_file():
-            made = EpisodeDataset(d, verify=False).manifest
-            checks = [("episodes", len(made["seeds"]), n), ("first seed", min(made["seeds"]), s0)]
-            if kind == "tokens":  # privileged state has its own width, and no video
-                checks.append(("feature_dim", made["feature_dim"], sc.feature_dim))
-                if video:  # a --no-video table's datasets hold no frames for the video row
-                    checks.append(("video", bool(made.get("video")), True))
-            for key, there, wanted in checks:
-                if there != wanted:
-                    raise ValueError(f"--out {out}: its dataset {d.name!r} has {key} {there}, "
-                                     f"this table asks for {wanted}; use a new --out")
+        tokens = kind == "tokens"  # privileged state has its own width, and no video
+        check_dataset(out, d, n, s0, feature_dim=sc.feature_dim if tokens else None,
+                      video=video and tokens)
     for method in methods:
-        run = _run_dir(out, method)
-        if (run / "manifest.json").is_file():
-            trained = read_manifest(run)["bc_config"]
-            for key, wanted in (("epochs", sc.epochs), ("seed", seed)):
-                if trained[key] != wanted:
-                    raise ValueError(f"--out {out}: its run {run.name!r} was trained with "
-                                     f"{key} {trained[key]}, this table asks for {wanted}; "
-                                     "use a new --out")
+        check_run(out, _run_dir(out, method), sc.epochs, seed)
 
 
 def default_methods(slow_rows: bool = False) -> list[str]:

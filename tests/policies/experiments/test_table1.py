@@ -66,18 +66,18 @@ def test_datasets_or_runs_made_at_other_settings_are_refused_first(tmp_path, mon
 
     run_table1(tmp_path, "micro", methods=["single-frame TFVT"], video=False)
     made = sorted(p.name for p in tmp_path.rglob("*"))
-    with pytest.raises(ValueError, match=r"run 'single-frame_TFVT' was trained with seed 0, "
-                                         r"this table asks for 1; use a new --out"):
+    with pytest.raises(ValueError, match=r"run 'single-frame_TFVT' has seed 0, "
+                                         r"this command asks for 1; use a new --out"):
         run_table1(tmp_path, "micro", methods=["single-frame TFVT"], video=False, seed=1)
     with pytest.raises(ValueError, match=r"dataset 'a_lobby_train' has video False, this "
-                                         r"table asks for True; use a new --out"):
+                                         r"command asks for True; use a new --out"):
         run_table1(tmp_path, "micro", methods=["single-frame TFVT"], video=True)
     monkeypatch.setitem(SCALES, "micro", replace(SCALES["micro"], epochs=2))
-    with pytest.raises(ValueError, match=r"run 'single-frame_TFVT' was trained with epochs 1, "
-                                         r"this table asks for 2; use a new --out"):
+    with pytest.raises(ValueError, match=r"run 'single-frame_TFVT' has epochs 1, "
+                                         r"this command asks for 2; use a new --out"):
         run_table1(tmp_path, "micro", methods=["single-frame TFVT", CEILING], video=False)
     monkeypatch.setitem(SCALES, "micro", replace(SCALES["micro"], train_episodes=4))
-    with pytest.raises(ValueError, match=r"dataset 'a_lobby_train' has episodes 3, this table "
+    with pytest.raises(ValueError, match=r"dataset 'a_lobby_train' has episodes 3, this command "
                                          r"asks for 4; use a new --out"):
         run_table1(tmp_path, "micro", methods=["single-frame TFVT"], video=False)
     assert sorted(p.name for p in tmp_path.rglob("*")) == made  # nothing made or changed

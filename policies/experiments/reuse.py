@@ -1,0 +1,49 @@
+"""Checks on the finished steps a command reuses when it is re-run into the same folder.
+
+``table1`` and ``make-pretrained`` skip a dataset or a training run that has a manifest, so
+that an interrupted command continues where it stopped. One made at other settings (another
+scale, ``--episodes``, ``--epochs`` or ``--seed``) would then be used silently; these checks
+refuse it before any work, with one line that names the folder and the setting.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from envs.dataset import EpisodeDataset
+from policies.train.run_manifest import read_manifest
+
+
+def _refuse(out: Path, what: str, key: str, there: object, wanted: object) -> None:
+    if there != wanted:
+        raise ValueError(f"--out {out}: its {what} has {key} {there}, this command asks for "
+                         f"{wanted}; use a new --out")
+
+
+def check_dataset(out: Path, d: Path, episodes: int, first_seed: int,
+                  feature_dim: int | None = None, video: bool = False) -> None:
+    """Refuse the finished dataset ``d`` (under ``out``) unless it holds what is asked for.
+
+    ``episodes`` seeds from ``first_seed``; ``feature_dim`` (None: not checked) appearance
+    values per token; frames for the video baseline if ``video``. An unfinished one (no
+    manifest) is not checked: :func:`envs.dataset.generate` resumes it with its own checks.
+    """
+    if not (d / "manifest.json").is_file():
+        return
+    made = EpisodeDataset(d, verify=False).manifest
+    what = f"dataset {d.name!r}"
+    _refuse(out, what, "episodes", len(made["seeds"]), episodes)
+    _refuse(out, what, "first seed", min(made["seeds"]), first_seed)
+    if feature_dim is not None:
+        _refuse(out, what, "feature_dim", made["feature_dim"], feature_dim)
+    if video:
+        _refuse(out, what, "video", bool(made.get("video")), True)
+
+
+def check_run(out: Path, run: Path, epochs: int, seed: int) -> None:
+    """Refuse the finished training run ``run`` (under ``out``) unless trained as asked."""
+    if not (run / "manifest.json").is_file():
+        return
+    trained = read_manifest(run)["bc_config"]
+    _refuse(out, f"run {run.name!r}", "epochs", trained["epochs"], epochs)
+    _refuse(out, f"run {run.name!r}", "seed", trained["seed"], seed)

@@ -1,0 +1,48 @@
+"""A re-run reuses finished datasets and runs only when they were made at the settings asked."""
+
+from __future__ import annotations
+
+import pytest
+
+from envs.dataset import generate
+from policies.experiments.make_pretrained import SEEDS, make_pretrained
+from policies.experiments.reuse import check_dataset, check_run
+from policies.train.runs import train_run
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+SHORT = {"episode.seconds": 10.0, "sensor.feature_dim": 32}
+
+
+def test_a_dataset_and_a_run_pass_at_their_settings_and_are_named_at_others(tmp_path):
+    data = tmp_path / "data" / "a_lobby_train"
+    generate(data, "a_lobby", 3, 7, overrides=SHORT, progress=False, self_memory=True)
+    check_dataset(tmp_path, data, 3, 7, feature_dim=32)
+    check_dataset(tmp_path, tmp_path / "data" / "unfinished", 99, 0)  # nothing to check
+    for kwargs, message in (({"episodes": 4, "first_seed": 7}, "episodes 3, .* asks for 4"),
+                            ({"episodes": 3, "first_seed": 0}, "first seed 7, .* asks for 0"),
+                            ({"episodes": 3, "first_seed": 7, "feature_dim": 512},
+                             "feature_dim 32, .* asks for 512"),
+                            ({"episodes": 3, "first_seed": 7, "video": True},
+                             "video False, .* asks for True")):
+        with pytest.raises(ValueError, match=f"^--out {tmp_path}: its dataset 'a_lobby_train' "
+                                             f"has {message}; use a new --out$"):
+            check_dataset(tmp_path, data, **kwargs)
+    run = tmp_path / "run"
+    train_run([data], run, epochs=1, seed=3, progress=False)
+    check_run(tmp_path, run, 1, 3)
+    with pytest.raises(ValueError, match="its run 'run' has epochs 1, this command asks for 2"):
+        check_run(tmp_path, run, 2, 3)
+    with pytest.raises(ValueError, match="its run 'run' has seed 3, this command asks for 0"):
+        check_run(tmp_path, run, 1, 0)
+
+
+def test_make_pretrained_refuses_a_folder_of_other_episodes_before_any_work(tmp_path):
+    data = tmp_path / "data" / "a_lobby_train"
+    generate(data, "a_lobby", 2, SEEDS["a_lobby"]["train"], overrides={"episode.seconds": 10.0},
+             progress=False, self_memory=True)
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    with pytest.raises(ValueError, match="dataset 'a_lobby_train' has episodes 2, this command "
+                                         "asks for 3"):
+        make_pretrained(tmp_path, episodes=3, progress=False)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
