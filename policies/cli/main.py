@@ -298,7 +298,8 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
     if args.dagger and args.dagger_episodes < 1:
         raise CliError(f"--dagger-episodes: expected at least 1, got {args.dagger_episodes}")
     kwargs = dict(preset=args.preset, ablate=args.ablate, history=args.history,
-                  batch_size=args.batch_size, lr=args.lr, seed=args.seed, device=args.device,
+                  batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
+                  seed=args.seed, device=args.device,
                   negatives_per_positive=args.negatives_per_positive, dropout=args.dropout,
                   weight_decay=args.weight_decay, action_targets=args.action_targets,
                   processes=args.processes, command=_command_line(args))
@@ -659,7 +660,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--history", type=int, default=10, help="frames per window (1 = single frame)")
     p.add_argument("--epochs", type=int, default=20, help="passes over the training set")
     p.add_argument("--batch-size", type=int, default=64, help="samples per optimisation step")
-    p.add_argument("--lr", type=_positive_float, default=3e-4, help="Adam learning rate")
+    p.add_argument("--lr", type=_positive_float, default=3e-4,
+                   help="Adam learning rate (the peak one under --lr-schedule cosine)")
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+                   help="constant, or cosine: from --lr down to 0 over the run")
     p.add_argument("--seed", type=int, default=0, help="seed of the split, shuffling, dropout")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device")
     p.add_argument("--negatives-per-positive", type=_positive_float, default=4.0,

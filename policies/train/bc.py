@@ -57,6 +57,25 @@ _DTYPES = {
 }
 
 
+LR_SCHEDULES = ("constant", "cosine")
+"""Learning-rate schedules of :class:`BCConfig` (``lr_schedule``)."""
+
+
+def scheduled_lr(lr: float, schedule: str, progress: float) -> float:
+    """The learning rate at ``progress`` (0 = first step, 1 = end of the run) of ``schedule``.
+
+    Args:
+        lr: the base (peak) rate.
+        schedule: one of :data:`LR_SCHEDULES`.
+        progress: share of the run's optimisation steps already taken, in [0, 1].
+    """
+    if schedule == "constant":
+        return lr
+    if schedule == "cosine":
+        return 0.5 * lr * (1.0 + math.cos(math.pi * min(max(progress, 0.0), 1.0)))
+    raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {schedule!r}")
+
+
 @dataclass(frozen=True)
 class BCConfig:
     """Behaviour-cloning settings.
@@ -64,7 +83,12 @@ class BCConfig:
     Attributes:
         epochs: passes over the training set.
         batch_size: samples per optimisation step.
-        lr: Adam learning rate (1e-4 as the public code).
+        lr: Adam learning rate (1e-4 as the public code); the peak rate under a schedule.
+        lr_schedule: ``"constant"`` (the public code) or ``"cosine"``: the rate falls from
+            ``lr`` to 0 over the run by half a cosine, set before every optimisation step
+            from the step's place in the run (epoch and batch), so a resumed run follows the
+            same curve. The same number of epochs then ends on small steps, where a
+            constant rate keeps jumping around the minimum it has found.
         weight_decay: coupled L2 coefficient of Adam (public code: 0.1; default 0).
         seed: seed of shuffling and dropout.
         trigger_weight: weight of the trigger BCE (×5 as the public code).
@@ -92,6 +116,7 @@ class BCConfig:
     epochs: int = 20
     batch_size: int = 64
     lr: float = 1e-4
+    lr_schedule: str = "constant"
     weight_decay: float = 0.0
     seed: int = 0
     trigger_weight: float = 5.0
@@ -114,6 +139,9 @@ class BCConfig:
         if self.select_by not in ("val_loss", "val_trigger_ap"):
             raise ValueError(f"select_by must be 'val_loss' or 'val_trigger_ap', got "
                              f"{self.select_by!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got "
+                             f"{self.lr_schedule!r}")
         if self.action_targets not in ("expert", "label"):
             raise ValueError(f"action_targets must be 'expert' or 'label', got "
                              f"{self.action_targets!r}")
@@ -469,7 +497,11 @@ def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset
         sums = torch.zeros(6, dtype=torch.float64)  # loss, trigger, action, target, correct, n
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False,
                    disable=not show)
-        for batch in bar:
+        steps = len(loader)  # the same on every process: each takes a share of every batch
+        for step, batch in enumerate(bar):
+            lr = scheduled_lr(cfg.lr, cfg.lr_schedule, (epoch + step / steps) / cfg.epochs)
+            for param_group in opt.param_groups:
+                param_group["lr"] = lr
             batch = _to(batch, device)
             # The whole batch's counts travel while the forward runs (one wait per step less).
             counted = group.start_sum(label_counts(batch)) if group.world > 1 else None

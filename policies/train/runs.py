@@ -114,7 +114,8 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
               visual_dropout: float | None = None, visual_scale: float | None = None,
               action_targets: str = "expert", overwrite: bool = False,
               in_progress: bool = False, max_episodes: int | None = None,
-              processes: int | None = None, encoder: str = "transformer") -> dict[str, Any]:
+              processes: int | None = None, encoder: str = "transformer",
+              lr_schedule: str = "constant") -> dict[str, Any]:
     """Behaviour-clone TFVT on the union of ``data`` directories; return the manifest.
 
     ``out`` must be missing or empty unless ``resume`` (continue from ``out/last.pt``) or
@@ -138,6 +139,8 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
 
     ``encoder``: :data:`policies.model.tfvt.ENCODERS` (``token_gru``: the attention-free
     baseline of Table I, same tokens, heads and loss).
+
+    ``lr_schedule``: :attr:`policies.train.bc.BCConfig.lr_schedule` (``lr`` is its peak).
 
     ``max_episodes``: use only the first ``max_episodes`` episodes (by seed) of each dataset,
     split by :func:`nested_split` (not :func:`envs.dataset.split_by_seed`), so that runs with
@@ -213,7 +216,8 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
     # One process trains on one thread: two threads were only ~7% faster on idle cores and
     # ~3x slower with another job on a core (docs/benchmarks.md, `lobby-sim bench model`:
     # 256 vs 238 samples/s idle, 82 vs 262 with one core busy).
-    cfg = BCConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device,
+    cfg = BCConfig(epochs=epochs, batch_size=batch_size, lr=lr, lr_schedule=lr_schedule,
+                   seed=seed, device=device,
                    weight_decay=weight_decay, select_by="val_trigger_ap", progress=progress,
                    num_threads=1, action_targets=action_targets, processes=processes)
     t0 = time.perf_counter()

@@ -42,6 +42,23 @@ def _one_line(capsys) -> str:
 # train-bc --out: refused, overwritten, incomplete
 
 
+def test_train_bc_lr_schedule_reaches_the_run_and_offers_every_schedule(made, tmp_path):
+    from policies.cli.main import build_parser
+    from policies.train.bc import LR_SCHEDULES
+
+    data, _ = made
+    run = tmp_path / "cosine"
+    assert main(["train-bc", "--data", str(data), "--out", str(run), "--epochs", "1",
+                 "--batch-size", "8", "--lr", "6e-4", "--lr-schedule", "cosine"]) == 0
+    bc = json.loads((run / "manifest.json").read_text())["bc_config"]
+    assert (bc["lr"], bc["lr_schedule"]) == (6e-4, "cosine")
+    sub = next(a for a in build_parser()._actions if hasattr(a, "choices") and
+               isinstance(a.choices, dict)).choices["train-bc"]
+    option = next(a for a in sub._actions if "--lr-schedule" in a.option_strings)
+    assert tuple(option.choices) == LR_SCHEDULES
+
+
+
 def test_train_bc_refuses_an_existing_run_folder(made, tmp_path, capsys):
     data, run = made
     run = _copy(run, tmp_path)

@@ -10,7 +10,7 @@ import torch
 from torch.utils.data import Dataset
 
 from policies.model.tfvt import TFVT, TFVTConfig, load_checkpoint
-from policies.train.bc import BCConfig, collate, evaluate, train_bc
+from policies.train.bc import BCConfig, collate, evaluate, scheduled_lr, train_bc
 
 N, M, D, K = 3, 5, 16, 6
 CFG = TFVTConfig(feature_dim=D, d_model=32, n_heads=2, ffn_dim=64, n_blocks=2, history=N,
@@ -283,3 +283,43 @@ def test_loss_curve_ticks_only_whole_epochs(epochs):
     assert labels and all(lab.lstrip("−-").isdigit() for lab in labels), labels
     # Every epoch the run had is plotted, first to last.
     assert list(ax.lines[0].get_xdata()) == list(range(1, epochs + 1))
+
+
+def test_scheduled_lr_follows_half_a_cosine_to_zero():
+    assert scheduled_lr(3e-4, "constant", 0.7) == 3e-4
+    assert scheduled_lr(3e-4, "cosine", 0.0) == pytest.approx(3e-4)
+    assert scheduled_lr(3e-4, "cosine", 0.5) == pytest.approx(1.5e-4)
+    assert scheduled_lr(3e-4, "cosine", 1.0) == pytest.approx(0.0, abs=1e-12)
+    assert scheduled_lr(3e-4, "cosine", 0.25) > scheduled_lr(3e-4, "cosine", 0.75)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        scheduled_lr(3e-4, "linear", 0.5)
+    with pytest.raises(ValueError, match="lr_schedule must be one of"):
+        BCConfig(lr_schedule="linear")
+
+
+def test_cosine_schedule_ends_on_small_steps_and_resumes_on_its_curve(tmp_path):
+    cfg = CFG.replace(dropout=0.1)
+    full = make_model(cfg, seed=7)
+    ref = train_bc(full, Toy(24), Toy(8, seed=1), tmp_path / "full",
+                   fast_cfg(epochs=4, lr_schedule="cosine"))
+    _, extra = load_checkpoint(tmp_path / "full" / "last.pt")
+    steps = 3  # 24 samples in batches of 8
+    last = extra["optimizer"]["param_groups"][0]["lr"]
+    assert last == pytest.approx(scheduled_lr(1e-3, "cosine", (3 + (steps - 1) / steps) / 4))
+    assert last < 0.02 * 1e-3
+    # Stopped after epoch 2 of 4 and resumed: the same curve, so the same weights.
+    part = make_model(cfg, seed=7)
+    train_bc(part, Toy(24), Toy(8, seed=1), tmp_path / "part",
+             fast_cfg(epochs=4, lr_schedule="cosine"), on_epoch=lambda e: e["epoch"] == 1)
+    resumed = make_model(cfg, seed=99)
+    res = train_bc(resumed, Toy(24), Toy(8, seed=1), tmp_path / "part",
+                   fast_cfg(epochs=4, lr_schedule="cosine"), resume=True)
+    assert res["resumed_from_epoch"] == 1
+    assert [h["train_loss"] for h in res["history"]] == [h["train_loss"] for h in ref["history"]]
+    sd_a, sd_b = full.state_dict(), resumed.state_dict()
+    assert all(torch.equal(sd_a[k], sd_b[k]) for k in sd_a)
+    # And it is not the constant rate's run.
+    const = make_model(cfg, seed=7)
+    other = train_bc(const, Toy(24), Toy(8, seed=1), tmp_path / "const", fast_cfg(epochs=4))
+    assert [h["train_loss"] for h in other["history"]] != \
+        [h["train_loss"] for h in ref["history"]]
