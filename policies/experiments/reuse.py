@@ -40,10 +40,19 @@ def check_dataset(out: Path, d: Path, episodes: int, first_seed: int,
         _refuse(out, what, "video", bool(made.get("video")), True)
 
 
-def check_run(out: Path, run: Path, epochs: int, seed: int) -> None:
-    """Refuse the finished training run ``run`` (under ``out``) unless trained as asked."""
+def check_run(out: Path, run: Path, epochs: int, seed: int,
+              lr_schedule: str = "constant", lr: float | None = None) -> None:
+    """Refuse the finished training run ``run`` (under ``out``) unless trained as asked.
+
+    ``lr_schedule``: :attr:`policies.train.bc.BCConfig.lr_schedule`; runs made before it
+    existed trained at a constant rate. ``lr``: Adam's (peak) rate; None: not checked.
+    """
     if not (run / "manifest.json").is_file():
         return
     trained = read_manifest(run)["bc_config"]
     _refuse(out, f"run {run.name!r}", "epochs", trained["epochs"], epochs)
     _refuse(out, f"run {run.name!r}", "seed", trained["seed"], seed)
+    _refuse(out, f"run {run.name!r}", "lr_schedule", trained.get("lr_schedule", "constant"),
+            lr_schedule)
+    if lr is not None:
+        _refuse(out, f"run {run.name!r}", "lr", trained["lr"], lr)

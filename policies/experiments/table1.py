@@ -109,7 +109,12 @@ ROW_NOTES = (
 
 @dataclass(frozen=True)
 class Scale:
-    """How much data and training a table run uses."""
+    """How much data and training a table run uses.
+
+    ``lr`` and ``lr_schedule`` are the behaviour-cloning rows' Adam learning rate (the peak one
+    under a schedule) and :attr:`policies.train.bc.BCConfig.lr_schedule`; every token row
+    trains with them (the video baseline has its own trainer).
+    """
 
     train_episodes: int
     test_episodes: int
@@ -119,6 +124,8 @@ class Scale:
     video_clip: tuple[int, int] = (10, 1)
     feature_dim: int = 512
     workers: int = 2
+    lr: float = 3e-4
+    lr_schedule: str = "constant"
 
 
 SCALES = {
@@ -133,9 +140,11 @@ SCALES = {
     # its 20-epoch best by epoch 12 (constant learning rate, so the first 12 epochs of a
     # 20-epoch run). The video baseline trains 20 (its validation AP still rose at 20); its
     # clip, 5 frames at 64x36 px, was chosen on validation at this scale (2026-12-17), and
-    # ``--slow-rows`` chooses it again.
+    # ``--slow-rows`` chooses it again. The token rows' learning rate falls from 6e-4 to 0 by
+    # a cosine: the full model's best validation AP was 0.935 / 0.945 (seeds 0 / 1) against
+    # 0.925 / 0.937 at a constant 3e-4 (2026-12-18, docs/table1_small.md).
     "small": Scale(train_episodes=320, test_episodes=30, epochs=12, video_epochs=20,
-                   video_sweep_epochs=5, video_clip=(5, 1)),
+                   video_sweep_epochs=5, video_clip=(5, 1), lr=6e-4, lr_schedule="cosine"),
     # Closer to the paper's ~3900 positives; for a GPU machine.
     "paper": Scale(train_episodes=1200, test_episodes=200, epochs=30, video_epochs=30,
                    video_sweep_epochs=5),
@@ -230,7 +239,8 @@ def _check_reusable(out: Path, methods: list[str], video: bool, sc: Scale, seed:
         check_dataset(out, d, n, s0, feature_dim=sc.feature_dim if tokens else None,
                       video=video and tokens)
     for method in methods:
-        check_run(out, _run_dir(out, method), sc.epochs, seed)
+        check_run(out, _run_dir(out, method), sc.epochs, seed, lr_schedule=sc.lr_schedule,
+                  lr=sc.lr)
 
 
 def default_methods(slow_rows: bool = False) -> list[str]:
@@ -329,7 +339,8 @@ def run_table1(out: str | os.PathLike[str], scale: str = "small", seed: int = 0,
         if not (run / "manifest.json").is_file():
             # An interrupted run (INCOMPLETE, no manifest yet) continues from its last epoch.
             train_run(train_dirs, run, ablate=spec["ablate"], history=spec["history"],
-                      epochs=sc.epochs, seed=seed, progress=progress, resume=run.exists(),
+                      epochs=sc.epochs, lr=sc.lr, lr_schedule=sc.lr_schedule, seed=seed,
+                      progress=progress, resume=run.exists(),
                       action_targets=spec.get("action_targets", "expert"),
                       encoder=spec.get("encoder", "transformer"),
                       command=f"table1 --scale {scale}")

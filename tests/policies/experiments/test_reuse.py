@@ -35,6 +35,13 @@ def test_a_dataset_and_a_run_pass_at_their_settings_and_are_named_at_others(tmp_
         check_run(tmp_path, run, 2, 3)
     with pytest.raises(ValueError, match="its run 'run' has seed 3, this command asks for 0"):
         check_run(tmp_path, run, 1, 0)
+    with pytest.raises(ValueError, match="its run 'run' has lr_schedule constant, this command "
+                                         "asks for cosine"):
+        check_run(tmp_path, run, 1, 3, lr_schedule="cosine")
+    check_run(tmp_path, run, 1, 3, lr=3e-4)
+    with pytest.raises(ValueError, match="its run 'run' has lr 0.0003, this command asks for "
+                                         "0.0006"):
+        check_run(tmp_path, run, 1, 3, lr=6e-4)
 
 
 def test_make_pretrained_refuses_a_folder_of_other_episodes_before_any_work(tmp_path):
