@@ -34,7 +34,7 @@ from lobby_sim.atomic_write import save_json, save_text
 from policies.common.provenance import provenance
 from policies.eval.offline import evaluate_run
 from policies.eval.online import evaluate_online, markdown_table
-from policies.experiments.reuse import check_dataset, check_run
+from policies.experiments.reuse import check_dataset, check_run, check_study
 from policies.train.pretrained import (
     WEIGHTS_DIR,
     WEIGHTS_NAME,
@@ -77,6 +77,8 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
         for split, n in (("train", episodes), ("test", test_episodes)):
             check_dataset(out, out / "data" / f"{lob}_{split}", n, SEEDS[lob][split])
     check_run(out, out / "run", epochs, seed)
+    for lob in LOBBIES:
+        check_study(out, out / f"online_{lob}", online_episodes, SEEDS[lob]["online"])
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     stamps: dict[str, float] = {}

@@ -1,17 +1,20 @@
 """Checks on the finished steps a command reuses when it is re-run into the same folder.
 
-``table1`` and ``make-pretrained`` skip a dataset or a training run that has a manifest, so
-that an interrupted command continues where it stopped. One made at other settings (another
-scale, ``--episodes``, ``--epochs`` or ``--seed``) would then be used silently; these checks
-refuse it before any work, with one line that names the folder and the setting.
+``table1`` and ``make-pretrained`` skip a dataset, a training run or a user study that is
+finished, so that an interrupted command continues where it stopped. One made at other
+settings (another scale, ``--episodes``, ``--epochs``, ``--online-episodes`` or ``--seed``,
+another learning rate) would then be used silently; these checks refuse it before any work,
+with one line that names the folder and the setting.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from envs.dataset import EpisodeDataset
 from policies.train.run_manifest import read_manifest
+from policies.video.train import finished_video_run
 
 
 def _refuse(out: Path, what: str, key: str, there: object, wanted: object) -> None:
@@ -56,3 +59,31 @@ def check_run(out: Path, run: Path, epochs: int, seed: int,
             lr_schedule)
     if lr is not None:
         _refuse(out, f"run {run.name!r}", "lr", trained["lr"], lr)
+
+
+def check_video_run(out: Path, run: Path, epochs: int, seed: int) -> None:
+    """Refuse the finished video-baseline run ``run`` unless trained ``epochs`` with ``seed``.
+
+    An unfinished one is not checked: it is trained again from the start
+    (:func:`policies.video.train.finished_video_run`).
+    """
+    trained = finished_video_run(run)
+    if trained is None:
+        return
+    _refuse(out, f"run {run.name!r}", "epochs", trained["epochs"], epochs)
+    _refuse(out, f"run {run.name!r}", "seed", trained["seed"], seed)
+
+
+def check_study(out: Path, study: Path, episodes: int, first_seed: int) -> None:
+    """Refuse the finished user study ``study`` unless it ran ``episodes`` from ``first_seed``.
+
+    ``study`` is an ``evaluate-online --out`` folder; an unfinished one (no manifest yet) is
+    run again, not checked.
+    """
+    manifest = study / "manifest.json"
+    if not manifest.is_file():
+        return
+    seeds = json.loads(manifest.read_text())["seeds"]
+    what = f"user study {study.name!r}"
+    _refuse(out, what, "episodes", len(seeds), episodes)
+    _refuse(out, what, "first seed", min(seeds), first_seed)

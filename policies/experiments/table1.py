@@ -27,6 +27,7 @@ from policies.common.provenance import provenance
 from policies.eval.offline import evaluate_run
 from policies.experiments.reuse import check_dataset, check_run
 from policies.experiments.video_rows import (
+    check_video_runs,
     format_clip_choice,
     format_curve,
     video_baseline_rows,
@@ -241,6 +242,8 @@ def _check_reusable(out: Path, methods: list[str], video: bool, sc: Scale, seed:
     for method in methods:
         check_run(out, _run_dir(out, method), sc.epochs, seed, lr_schedule=sc.lr_schedule,
                   lr=sc.lr)
+    if video:
+        check_video_runs(out, LOBBIES, sc, seed)
 
 
 def default_methods(slow_rows: bool = False) -> list[str]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -14,8 +15,9 @@ from policies.common.metrics import (
     max_f1_threshold,
     precision_recall_f1,
 )
+from policies.experiments.reuse import check_video_run
 from policies.video.model import VideoBaselineConfig, load_video_baseline
-from policies.video.train import train_video_baseline, video_scores
+from policies.video.train import finished_video_run, train_video_baseline, video_scores
 
 CLIP_CANDIDATES: tuple[tuple[int, int], ...] = ((10, 1), (5, 1), (10, 2), (16, 2))
 """(frames per clip, spatial downsampling) the video baseline chooses from on validation: the
@@ -59,6 +61,19 @@ def _config(train: EpisodeDataset, clip: tuple[int, int]) -> VideoBaselineConfig
                                history=clip[0], downsample=clip[1])
 
 
+def check_video_runs(out: Path, lobbies: Sequence[str], scale, seed: int) -> None:
+    """Refuse ``out`` if a finished video run in it was trained at other epochs or seed.
+
+    The runs :func:`video_baseline_rows` would reuse: each lobby's baseline at any candidate
+    clip (``scale.video_epochs``) and the clip choice's candidates (``scale.video_sweep_epochs``).
+    """
+    for lob in lobbies:
+        for clip in CLIP_CANDIDATES:
+            check_video_run(out, out / "runs" / _run_name(lob, clip), scale.video_epochs, seed)
+            check_video_run(out, out / "runs" / f"video_{lob}_clips" / f"h{clip[0]}_d{clip[1]}",
+                            scale.video_sweep_epochs, seed)
+
+
 def choose_clip(train: EpisodeDataset, tr: list[int], va: list[int], folder: Path,
                 epochs: int, seed: int, progress: bool,
                 default: tuple[int, int] = CLIP_CANDIDATES[0],
@@ -80,7 +95,7 @@ def choose_clip(train: EpisodeDataset, tr: list[int], va: list[int], folder: Pat
     records = []
     for clip in CLIP_CANDIDATES:
         run = folder / f"h{clip[0]}_d{clip[1]}"
-        if not (run / "best.pt").is_file():
+        if finished_video_run(run) is None:  # absent, or interrupted: trained from the start
             train_video_baseline(train, tr, va, run, cfg=_config(train, clip), epochs=epochs,
                                  seed=seed, progress=progress, num_threads=2)
         history = json.loads((run / "history.json").read_text())
@@ -131,7 +146,7 @@ def video_baseline_rows(out: Path, data: dict[str, dict[str, Path]], scale, seed
                                        scale.video_sweep_epochs if choose else 0, seed,
                                        progress, default=scale.video_clip)
         run = out / "runs" / _run_name(lob, clip)
-        if not (run / "best.pt").is_file():
+        if finished_video_run(run) is None:
             train_video_baseline(train, tr, va, run, cfg=_config(train, clip),
                                  epochs=scale.video_epochs, seed=seed, progress=progress,
                                  num_threads=2)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -183,6 +184,28 @@ def _selection_key(val: Mapping[str, float] | None, train_loss: float) -> tuple[
     return (ap if math.isfinite(ap) else -math.inf, -loss if math.isfinite(loss) else -math.inf)
 
 
+CONFIG_FILE = "video_baseline_config.json"
+"""What :func:`train_video_baseline` was asked for, written in its ``out_dir`` before epoch 1."""
+
+
+def finished_video_run(out_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The settings of the finished :func:`train_video_baseline` run in ``out_dir``, or None.
+
+    Finished: its ``history.json`` holds every epoch its settings asked for. ``best.pt``
+    alone says nothing: it is written from the first epoch on, and a stopped run does not
+    resume, so an interrupted one (None here) is trained again from the start.
+    """
+    config = os.path.join(os.fspath(out_dir), CONFIG_FILE)
+    history = os.path.join(os.fspath(out_dir), "history.json")
+    if not (os.path.isfile(config) and os.path.isfile(history)):
+        return None
+    with open(config) as f:
+        settings = json.load(f)
+    with open(history) as f:
+        done = len(json.load(f))
+    return settings if done >= int(settings["epochs"]) else None
+
+
 def train_video_baseline(train_ds: EpisodeDataset, train_shards: Sequence[int] | None,
                          val_shards: Sequence[int] | None, out_dir: str | os.PathLike,
                          cfg: VideoBaselineConfig | None = None, epochs: int = 10,
@@ -259,7 +282,7 @@ def train_video_baseline(train_ds: EpisodeDataset, train_shards: Sequence[int] |
         torch.manual_seed(int(seed))  # the initial weights
         model = R2Plus1D(cfg).to(dev)
         opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
-        save_json(os.path.join(out, "video_baseline_config.json"),
+        save_json(os.path.join(out, CONFIG_FILE),
             {"model": cfg.to_dict(), "epochs": epochs, "batch_size": batch_size, "lr": lr,
              "seed": seed, "weight_decay": weight_decay, "grad_clip": grad_clip,
              "train_shards": None if train_shards is None else [int(i) for i in train_shards],

@@ -5,8 +5,9 @@ from __future__ import annotations
 import pytest
 
 from envs.dataset import generate
+from policies.eval.online import evaluate_online
 from policies.experiments.make_pretrained import SEEDS, make_pretrained
-from policies.experiments.reuse import check_dataset, check_run
+from policies.experiments.reuse import check_dataset, check_run, check_study
 from policies.train.runs import train_run
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -53,3 +54,17 @@ def test_make_pretrained_refuses_a_folder_of_other_episodes_before_any_work(tmp_
                                          "asks for 3"):
         make_pretrained(tmp_path, episodes=3, progress=False)
     assert sorted(p.name for p in tmp_path.rglob("*")) == before
+
+
+def test_a_user_study_of_other_episodes_or_seeds_is_refused(tmp_path):
+    study = tmp_path / "online_a_lobby"
+    check_study(tmp_path, study, 3, 270_000)  # not run yet: nothing to check
+    evaluate_online(["reactive"], "a_lobby", 2, 270_000, out_dir=study,
+                    overrides={"episode.seconds": 5.0}, progress=False)
+    check_study(tmp_path, study, 2, 270_000)
+    with pytest.raises(ValueError, match=f"^--out {tmp_path}: its user study 'online_a_lobby' "
+                                         f"has episodes 2, this command asks for 100; use a new "
+                                         f"--out$"):
+        check_study(tmp_path, study, 100, 270_000)
+    with pytest.raises(ValueError, match="has first seed 270000, this command asks for 0"):
+        check_study(tmp_path, study, 2, 0)

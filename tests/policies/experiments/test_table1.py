@@ -64,6 +64,7 @@ def test_the_ceiling_row_trains_and_tests_on_privileged_state(tmp_path):
 def test_datasets_or_runs_made_at_other_settings_are_refused_first(tmp_path, monkeypatch):
     from dataclasses import replace
 
+    micro = SCALES["micro"]
     run_table1(tmp_path, "micro", methods=["single-frame TFVT"], video=False)
     made = sorted(p.name for p in tmp_path.rglob("*"))
     with pytest.raises(ValueError, match=r"run 'single-frame_TFVT' has seed 0, "
@@ -76,11 +77,37 @@ def test_datasets_or_runs_made_at_other_settings_are_refused_first(tmp_path, mon
     with pytest.raises(ValueError, match=r"run 'single-frame_TFVT' has epochs 1, "
                                          r"this command asks for 2; use a new --out"):
         run_table1(tmp_path, "micro", methods=["single-frame TFVT", CEILING], video=False)
+    monkeypatch.setitem(SCALES, "micro", replace(micro, lr_schedule="cosine"))
+    with pytest.raises(ValueError, match=r"run 'single-frame_TFVT' has lr_schedule constant, "
+                                         r"this command asks for cosine; use a new --out"):
+        run_table1(tmp_path, "micro", methods=["single-frame TFVT"], video=False)
     monkeypatch.setitem(SCALES, "micro", replace(SCALES["micro"], train_episodes=4))
     with pytest.raises(ValueError, match=r"dataset 'a_lobby_train' has episodes 3, this command "
                                          r"asks for 4; use a new --out"):
         run_table1(tmp_path, "micro", methods=["single-frame TFVT"], video=False)
     assert sorted(p.name for p in tmp_path.rglob("*")) == made  # nothing made or changed
+
+
+def test_a_video_run_of_other_epochs_is_refused_and_an_interrupted_one_trained_again(
+        tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    micro = SCALES["micro"]
+    run_table1(tmp_path, "micro", methods=[], video=True)  # the video baseline only
+    video = tmp_path / "runs" / "video_a_lobby"
+    assert json.loads((video / "video_baseline_config.json").read_text())["epochs"] == 1
+    made = sorted(p.name for p in tmp_path.rglob("*"))
+    monkeypatch.setitem(SCALES, "micro", replace(micro, video_epochs=2))
+    with pytest.raises(ValueError, match=r"run 'video_a_lobby' has epochs 1, this command asks "
+                                         r"for 2; use a new --out"):
+        run_table1(tmp_path, "micro", methods=[], video=True)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == made
+    # Stopped before its one epoch was recorded (best.pt is there from the first epoch on):
+    # not finished, so not reused as it is, and not refused; trained again.
+    monkeypatch.setitem(SCALES, "micro", micro)
+    (video / "history.json").write_text("[]")
+    run_table1(tmp_path, "micro", methods=[], video=True)
+    assert len(json.loads((video / "history.json").read_text())) == 1
 
 
 def test_an_unknown_method_is_named():

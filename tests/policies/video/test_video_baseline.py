@@ -144,6 +144,21 @@ def test_video_samples_follow_window_samples(ds):
     np.testing.assert_array_equal(batch["video"][0].numpy(), ds.video(shard, step, 4))
 
 
+def test_a_run_is_finished_only_when_its_history_holds_every_epoch(run, tmp_path):
+    import shutil
+
+    from policies.video.train import finished_video_run
+
+    out, _ = run
+    assert finished_video_run(out)["epochs"] == 4
+    assert finished_video_run(tmp_path / "absent") is None
+    stopped = tmp_path / "stopped"
+    shutil.copytree(out, stopped)
+    hist = json.loads((stopped / "history.json").read_text())
+    (stopped / "history.json").write_text(json.dumps(hist[:3]))
+    assert (stopped / "best.pt").is_file() and finished_video_run(stopped) is None
+
+
 def test_training_writes_outputs_and_loss_falls(ds, run):
     out, res = run
     for name in ("best.pt", "last.pt", "history.json", "video_baseline_config.json"):
