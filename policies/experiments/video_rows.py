@@ -56,6 +56,16 @@ def _run_name(lob: str, clip: tuple[int, int]) -> str:
     return f"video_{lob}" if clip == CLIP_CANDIDATES[0] else f"video_{lob}_h{history}_d{downsample}"
 
 
+def _clips_folder(out: Path, lob: str) -> Path:
+    """Where the clip choice of lobby ``lob`` trains its candidates."""
+    return out / "runs" / f"video_{lob}_clips"
+
+
+def _candidate_run(folder: Path, clip: tuple[int, int]) -> Path:
+    """The run folder of candidate ``clip`` in a clip choice's ``folder``."""
+    return folder / f"h{clip[0]}_d{clip[1]}"
+
+
 def _config(train: EpisodeDataset, clip: tuple[int, int]) -> VideoBaselineConfig:
     return VideoBaselineConfig(num_actions=int(train.manifest["action_library"]["size"]),
                                history=clip[0], downsample=clip[1])
@@ -70,7 +80,7 @@ def check_video_runs(out: Path, lobbies: Sequence[str], scale, seed: int) -> Non
     for lob in lobbies:
         for clip in CLIP_CANDIDATES:
             check_video_run(out, out / "runs" / _run_name(lob, clip), scale.video_epochs, seed)
-            check_video_run(out, out / "runs" / f"video_{lob}_clips" / f"h{clip[0]}_d{clip[1]}",
+            check_video_run(out, _candidate_run(_clips_folder(out, lob), clip),
                             scale.video_sweep_epochs, seed)
 
 
@@ -94,7 +104,7 @@ def choose_clip(train: EpisodeDataset, tr: list[int], va: list[int], folder: Pat
         return default, []
     records = []
     for clip in CLIP_CANDIDATES:
-        run = folder / f"h{clip[0]}_d{clip[1]}"
+        run = _candidate_run(folder, clip)
         if finished_video_run(run) is None:  # absent, or interrupted: trained from the start
             train_video_baseline(train, tr, va, run, cfg=_config(train, clip), epochs=epochs,
                                  seed=seed, progress=progress, num_threads=2)
@@ -142,7 +152,7 @@ def video_baseline_rows(out: Path, data: dict[str, dict[str, Path]], scale, seed
     for lob, splits in data.items():
         train = EpisodeDataset(splits["train"], verify=False)
         tr, va = split_by_seed(train, 0.2, seed)
-        clip, candidates = choose_clip(train, tr, va, out / "runs" / f"video_{lob}_clips",
+        clip, candidates = choose_clip(train, tr, va, _clips_folder(out, lob),
                                        scale.video_sweep_epochs if choose else 0, seed,
                                        progress, default=scale.video_clip)
         run = out / "runs" / _run_name(lob, clip)
