@@ -73,7 +73,7 @@ def test_datasets_or_runs_made_at_other_settings_are_refused_first(tmp_path, mon
     with pytest.raises(ValueError, match=r"dataset 'a_lobby_train' has video False, this "
                                          r"command asks for True; use a new --out"):
         run_table1(tmp_path, "micro", methods=["single-frame TFVT"], video=True)
-    monkeypatch.setitem(SCALES, "micro", replace(SCALES["micro"], epochs=2))
+    monkeypatch.setitem(SCALES, "micro", replace(micro, epochs=2))
     with pytest.raises(ValueError, match=r"run 'single-frame_TFVT' has epochs 1, "
                                          r"this command asks for 2; use a new --out"):
         run_table1(tmp_path, "micro", methods=["single-frame TFVT", CEILING], video=False)
@@ -81,7 +81,7 @@ def test_datasets_or_runs_made_at_other_settings_are_refused_first(tmp_path, mon
     with pytest.raises(ValueError, match=r"run 'single-frame_TFVT' has lr_schedule constant, "
                                          r"this command asks for cosine; use a new --out"):
         run_table1(tmp_path, "micro", methods=["single-frame TFVT"], video=False)
-    monkeypatch.setitem(SCALES, "micro", replace(SCALES["micro"], train_episodes=4))
+    monkeypatch.setitem(SCALES, "micro", replace(micro, train_episodes=4))
     with pytest.raises(ValueError, match=r"dataset 'a_lobby_train' has episodes 3, this command "
                                          r"asks for 4; use a new --out"):
         run_table1(tmp_path, "micro", methods=["single-frame TFVT"], video=False)
