@@ -47,7 +47,7 @@ import os
 import sys
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -777,20 +777,28 @@ class EpisodeDataset:
 
 @dataclass(frozen=True)
 class SampleIndex:
-    """Which (shard, step) pairs are positives and which may serve as negatives."""
+    """Which (shard, step) pairs are positives and which may serve as negatives.
+
+    ``lead_ins`` (L, 3): (shard, step, trigger step) of the steps shortly before an expert
+    trigger (:func:`sample_index`'s ``lead_in``), each paired with the trigger it leads to.
+    """
 
     positives: np.ndarray  # (P, 2) int64
     negatives: np.ndarray  # (Q, 2) int64
+    lead_ins: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
 
 
 def sample_index(ds: EpisodeDataset, shards: Iterable[int] | None = None,
-                 margin: float = NEGATIVE_MARGIN) -> SampleIndex:
-    """Positives at expert trigger steps; negatives far from every trigger.
+                 margin: float = NEGATIVE_MARGIN, lead_in: float = 0.0) -> SampleIndex:
+    """Positives at expert trigger steps; negatives far from every trigger; lead-in steps.
 
     Negatives are steps at least ``margin`` seconds away from every trigger and outside
     interactions (the robot not busy), as the paper filtered out in-interaction segments.
+    Lead-in steps are the steps at most ``lead_in`` seconds before a trigger (robot not busy,
+    no trigger of their own), each paired with the next trigger: the expert greeted that
+    visitor a moment later, in the way the trigger's label says (none when ``lead_in`` is 0).
     """
-    pos, neg = [], []
+    pos, neg, lead = [], [], []
     for i in (range(len(ds.shards)) if shards is None else shards):
         sh = ds.shards[i]
         trig = np.asarray(sh["expert"][:, 0]) > 0
@@ -804,8 +812,17 @@ def sample_index(ds: EpisodeDataset, shards: Iterable[int] | None = None,
         steps = np.arange(sh.steps)
         pos.extend((i, s) for s in steps[trig])
         neg.extend((i, s) for s in steps[~near & ~busy & ~trig])
+        if lead_in > 0 and trig_times.size:
+            trig_steps = steps[trig]
+            # The next trigger at or after each step (times are sorted within an episode).
+            nxt = np.searchsorted(trig_steps, steps)
+            ok = (nxt < len(trig_steps)) & ~busy & ~trig
+            later = trig_steps[np.minimum(nxt, len(trig_steps) - 1)]
+            ok &= (t[later] - t) <= lead_in + 1e-9  # on the step grid: "1.0 s" includes 1.0
+            lead.extend((i, s, int(later[s])) for s in steps[ok])
     return SampleIndex(np.asarray(pos, np.int64).reshape(-1, 2),
-                       np.asarray(neg, np.int64).reshape(-1, 2))
+                       np.asarray(neg, np.int64).reshape(-1, 2),
+                       np.asarray(lead, np.int64).reshape(-1, 3))
 
 
 def split_by_seed(ds: EpisodeDataset, val_fraction: float, seed: int = 0
@@ -834,20 +851,28 @@ class WindowSamples:
             1:1; more shows the model more of the rare hard negatives per epoch).
         packed_features: each sample's ``features`` is ``(V, D)``, its valid tokens only
             (:meth:`EpisodeDataset.window`); ``policies.train.bc.collate`` concatenates them.
+        lead_in: seconds; every epoch also holds each step at most this long before an expert
+            trigger (:func:`sample_index`), labelled with that trigger's action (no target:
+            its slots are another frame's) and ``lead_in = 1``: the loss trains only *how* to
+            greet on them
+            (:func:`policies.model.losses.tfvt_loss`), never *when*. 0: none (the paper).
     """
 
     def __init__(self, ds: EpisodeDataset, shards: Sequence[int] | None, history: int,
                  balanced: bool, seed: int = 0, negatives_per_positive: float = 1.0,
-                 packed_features: bool = False):
+                 packed_features: bool = False, lead_in: float = 0.0):
         if negatives_per_positive <= 0:
             raise ValueError(f"negatives_per_positive must be > 0, got {negatives_per_positive}")
+        if not lead_in >= 0:
+            raise ValueError(f"lead_in must be >= 0 seconds, got {lead_in}")
         self.ds = ds
         self.packed_features = packed_features
         self.history = history
         self.balanced = balanced
         self.seed = seed
         self.negatives_per_positive = negatives_per_positive
-        self.index = sample_index(ds, shards)
+        self.lead_in = float(lead_in)
+        self.index = sample_index(ds, shards, lead_in=self.lead_in)
         self.set_epoch(0)
 
     def set_epoch(self, epoch: int) -> None:
@@ -860,7 +885,10 @@ class WindowSamples:
             negs = idx.negatives[np.sort(pick)]
         else:
             negs = idx.negatives
-        self.items = np.concatenate([idx.positives, negs]) if len(negs) else idx.positives
+        self.items = np.concatenate([idx.positives, negs, idx.lead_ins[:, :2]])
+        # The step whose expert label a sample carries: its own, or a lead-in's trigger.
+        self.label_steps = np.concatenate([idx.positives[:, 1], negs[:, 1],
+                                           idx.lead_ins[:, 2]])
 
     def __len__(self) -> int:
         return len(self.items)
@@ -877,8 +905,15 @@ class WindowSamples:
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         shard, step = (int(x) for x in self.items[i])
+        label_step = int(self.label_steps[i])
         out = self.ds.window(shard, step, self.history, packed_features=self.packed_features)
-        out.update(self.ds.labels(shard, step))
+        out.update(self.ds.labels(shard, label_step))
+        if self.lead_in > 0:
+            lead = label_step != step
+            out["lead_in"] = np.float32(lead)
+            if lead:
+                out["trigger"] = np.float32(0.0)
+                out["targets"] = np.zeros_like(out["targets"])
         out["time"] = np.float32(self.ds.shards[shard]["time"][step])
         out["shard"] = np.int64(shard)
         out["step"] = np.int64(step)

@@ -182,6 +182,17 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _non_negative_float(text: str) -> float:
+    """Parse a finite number >= 0 (an argparse type)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
+    return value
+
+
 def _probability(text: str) -> float:
     """Parse a number in (0, 1] (an argparse type)."""
     try:
@@ -302,7 +313,7 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
                   seed=args.seed, device=args.device,
                   negatives_per_positive=args.negatives_per_positive, dropout=args.dropout,
                   weight_decay=args.weight_decay, action_targets=args.action_targets,
-                  processes=args.processes, command=_command_line(args))
+                  processes=args.processes, lead_in=args.lead_in, command=_command_line(args))
     if args.device == "cuda":
         import torch
 
@@ -341,11 +352,20 @@ def _check_bc_run(run: str) -> dict:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    """Offline metrics (Table I) of a BC run on a test dataset."""
+    """Offline metrics (Table I) of a BC run on a test dataset, or on its validation episodes."""
     from envs.dataset import DatasetError, EpisodeDataset
-    from policies.eval.offline import evaluate_run, format_report
+    from policies.eval.offline import evaluate_run, evaluate_validation, format_report
 
+    if (args.data is None) == (not args.validation):
+        raise CliError("--data / --validation: expected exactly one (a test dataset, or the "
+                       "run's own validation episodes)")
     manifest = _check_bc_run(args.run)
+    if args.validation:
+        for name, res in evaluate_validation(args.run).items():
+            seeds = res["episodes"]
+            print(format_report(res, args.run, None, on=f"its {len(seeds)} validation "
+                                f"episodes of {name} (seeds {min(seeds)}-{max(seeds)})"))
+        return 0
     dim = EpisodeDataset(args.data, verify=False).feature_dim
     expected = manifest.get("model_config", {}).get("feature_dim", dim)
     if dim != expected:
@@ -544,7 +564,7 @@ def cmd_make_pretrained(args: argparse.Namespace) -> int:
     make_pretrained(args.out, episodes=args.episodes, test_episodes=args.test_episodes,
                     online_episodes=args.online_episodes, epochs=args.epochs, seed=args.seed,
                     install=args.install, progress=not args.no_progress,
-                    command=_command_line(args))
+                    command=_command_line(args), lead_in=args.lead_in)
     print(f"written: {Path(args.out) / 'pretrained.md'}"
           + (" (installed into policies/weights/ and docs/pretrained.md)" if args.install
              else ""))
@@ -673,6 +693,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-targets", choices=("expert", "label"), default="expert",
                    help="action loss against the expert's choice among equivalent actions "
                         "(same category and salutation), or against the one-hot label")
+    p.add_argument("--lead-in", type=_non_negative_float, default=0.0, metavar="SECONDS",
+                   help="also train how to greet (the category, never when) on the steps this "
+                        "long before each expert greeting (0: only at the greeting, as the paper)")
     p.add_argument("--processes", type=int, default=None,
                    help="data-parallel training processes, one thread each (default: 2 where "
                         "2 cores are usable and the run has >= 20000 samples, else 1)")
@@ -686,7 +709,11 @@ def build_parser() -> argparse.ArgumentParser:
                  "offline metrics (Table I) of a run on test data")
     p.add_argument("--run", required=True,
                    help="a finished train-bc run directory, or `pretrained` (the shipped model)")
-    p.add_argument("--data", required=True, help="the test dataset directory")
+    p.add_argument("--data", default=None,
+                   help="the test dataset directory (default: none; then --validation)")
+    p.add_argument("--validation", action="store_true",
+                   help="instead of --data: the run's own validation episodes, per lobby (to "
+                        "compare settings before any test set is touched)")
 
     p = _command(sub, "probe", cmd_probe,
                  "does the action head use what its features hold? (linear probes)")
@@ -831,6 +858,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="user-study episodes per lobby and policy")
     p.add_argument("--epochs", type=int, default=20, help="BC epochs")
     p.add_argument("--seed", type=int, default=0, help="seed of the training run")
+    p.add_argument("--lead-in", type=_non_negative_float, default=0.0, metavar="SECONDS",
+                   help="train how to greet on the steps this long before each expert greeting "
+                        "(train-bc --lead-in; 0: none, the shipped model's recipe)")
     p.add_argument("--install", action="store_true",
                    help="copy the files into policies/weights/ and the report to docs/")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

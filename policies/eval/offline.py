@@ -3,6 +3,8 @@
 ``evaluate_run`` scores a test dataset: precision / recall / F1 at the threshold of maximum F1
 chosen on the run's validation data of the test set's lobby, AP and AR over thresholds, for the
 three inference modes; an event-level score and the action-category agreement with the expert.
+``evaluate_validation`` gives the same on the run's own validation episodes, to compare
+settings before any test set is touched.
 """
 
 from __future__ import annotations
@@ -29,12 +31,16 @@ from policies.common.metrics import (
 from policies.model.tfvt import TFVT
 from policies.train.pretrained import resolve_run
 from policies.train.run_dir import check_complete
-from policies.train.run_manifest import RunError, read_manifest, run_library
+from policies.train.run_manifest import RunError, read_manifest, run_library, run_splits
 from policies.train.validation import (
+    SCORES,
+    labelled_rows,
+    max_f1_on,
     operating_threshold,
     score_steps,
     step_rows,
     threshold_source,
+    validation_sets,
 )
 
 
@@ -146,9 +152,59 @@ def evaluate_run(run: str | os.PathLike[str], data: str | os.PathLike[str],
     return res
 
 
-def format_report(res: dict[str, Any], run, data) -> str:
-    """A markdown report of :func:`evaluate_run`'s results."""
-    lines = [f"# Offline evaluation of `{run}` on `{data}`", "",
+def evaluate_validation(run: str | os.PathLike[str], progress: bool = True
+                        ) -> dict[str, dict[str, Any]]:
+    """:func:`evaluate_run`'s metrics on a run's own validation episodes, per lobby.
+
+    These are the episodes its checkpoint and thresholds were chosen on, never a test set: for
+    comparing training settings (and choosing one) before the test episodes are touched. The
+    threshold is each lobby's operating point, the max-F1 one on these same episodes, so F1 is
+    the best the run reaches on them (optimistic against a test set's); AP, AR and the category
+    agreement do not depend on it.
+
+    Returns:
+        {name: results}: the name is the lobby (its dataset's folder too, when the run holds
+        several datasets of one lobby); results as :func:`offline_metrics`', with
+        ``episodes`` (the validation seeds) added.
+
+    Raises:
+        RunError: as :func:`policies.train.validation.validation_sets` (no validation
+            episodes, or their dataset is gone: the shipped model's are not shipped).
+    """
+    run = check_complete(resolve_run(run))
+    manifest = read_manifest(run)
+    library = run_library(run, manifest)
+    if not (run / "best.pt").is_file():
+        raise RunError(f"--run {run}: no best.pt (expected a train-bc run directory)")
+    model = TFVT.from_checkpoint(run / "best.pt").eval()
+    scenarios = dict.fromkeys(s["data"].get("scenario") for s in run_splits(run, manifest)
+                              if s["val_seeds"])
+    out: dict[str, dict[str, Any]] = {}
+    for scenario in scenarios:
+        sets, what = validation_sets(run, manifest, scenario)
+        # Scored once: the operating points (:func:`operating_threshold`'s, chosen on these
+        # very episodes) come from the same scores as the metrics.
+        scored = [(ds, shards, score_steps(model, ds, shards, progress=progress))
+                  for ds, shards in sets]
+        labelled = [labelled_rows(scores, ds, shards) for ds, shards, scores in scored]
+        y = np.concatenate([labels for _, labels in labelled])
+        h = {score: max_f1_on(np.concatenate([scores[score][rows] for (_, _, scores), (rows, _)
+                                              in zip(scored, labelled)]), y, run, what)
+             for score in SCORES}
+        for ds, shards, scores in scored:
+            res = offline_metrics(scores, ds, h["trigger"], library, what, h["actor"])
+            res["episodes"] = [ds.seeds[i] for i in shards]
+            name = str(scenario) if len(sets) == 1 else f"{scenario} ({ds.root.name})"
+            out[name] = res
+    return out
+
+
+def format_report(res: dict[str, Any], run, data, on: str | None = None) -> str:
+    """A markdown report of :func:`evaluate_run`'s results.
+
+    ``on``: what the episodes are, in words, instead of ``data``'s path.
+    """
+    lines = [f"# Offline evaluation of `{run}` on {on or f'`{data}`'}", "",
              f"{res['positives']} positives, {res['negatives']} negatives (all of them, as the "
              f"paper's test set); threshold H = {res['threshold']:.3f} (max F1 on "
              f"{res['threshold_chosen_on']}).", "",

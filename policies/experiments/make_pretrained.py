@@ -55,6 +55,12 @@ EPISODES = 640
 """Training episodes per lobby: with 20 epochs, about an hour on 2 cores in all (the learning
 curve had not levelled off at 320, docs/learning_curve.md)."""
 
+LEAD_IN = 0.0
+"""Seconds before each expert greeting whose steps also train how to greet
+(:func:`policies.train.runs.train_run`'s ``lead_in``). None in the shipped recipe: a model
+re-made with 1.0 s scored better offline but not online (docs/pretrained.md, "Tried: lead-in
+samples")."""
+
 
 def _offline_row(res: dict[str, Any]) -> dict[str, Any]:
     keep = ("precision", "recall", "ap", "ar", "f1")
@@ -69,14 +75,14 @@ def _offline_row(res: dict[str, Any]) -> dict[str, Any]:
 def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
                     test_episodes: int = 60, online_episodes: int = 100, epochs: int = 20,
                     seed: int = 0, install: bool = False, progress: bool = True,
-                    command: str = "") -> dict[str, Any]:
+                    command: str = "", lead_in: float = LEAD_IN) -> dict[str, Any]:
     """Make the pretrained TFVT in ``out`` (see the module docstring); returns its record."""
     out = Path(out)
     # A rerun reuses finished datasets and the run: refuse ones made with other settings.
     for lob in LOBBIES:
         for split, n in (("train", episodes), ("test", test_episodes)):
             check_dataset(out, out / "data" / f"{lob}_{split}", n, SEEDS[lob][split])
-    check_run(out, out / "run", epochs, seed)
+    check_run(out, out / "run", epochs, seed, lead_in=lead_in)
     for lob in LOBBIES:
         check_study(out, out / f"online_{lob}", online_episodes, SEEDS[lob]["online"])
     out.mkdir(parents=True, exist_ok=True)
@@ -97,7 +103,7 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
     t = time.perf_counter()
     if not (run / "manifest.json").is_file():
         train_run([data[lob]["train"] for lob in LOBBIES], run, epochs=epochs, seed=seed,
-                  progress=progress, resume=run.exists(), command=command)
+                  progress=progress, resume=run.exists(), command=command, lead_in=lead_in)
     stamps["train"] = time.perf_counter() - t
     export = out / "export"
     pt = export / f"{WEIGHTS_NAME}.pt"
@@ -147,7 +153,7 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
             shutil.copyfile(out / "pretrained.md", docs / "pretrained.md")
     save_json(out / "manifest.json", provenance(
         "make-pretrained", command, episodes=episodes, test_episodes=test_episodes,
-        online_episodes=online_episodes, epochs=epochs, seed=seed, seeds=SEEDS,
+        online_episodes=online_episodes, epochs=epochs, seed=seed, lead_in=lead_in, seeds=SEEDS,
         installed=install, wall_seconds=time.perf_counter() - t0, stage_seconds=stamps))
     return pretrained_record(pt)
 
@@ -179,8 +185,10 @@ def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
         + " (first seeds: " + ", ".join(f"{lob} {SEEDS[lob]['train']}" for lob in LOBBIES)
         + ").",
         f"- **Training**: behaviour cloning (eq. 8), {tr['bc_config']['epochs']} epochs, "
-        f"{tr['negatives_per_positive']:g} negatives per positive, {tr['processes']} "
-        f"processes; {tr['train_samples_per_epoch']} samples per epoch, "
+        f"{tr['negatives_per_positive']:g} negatives per positive, "
+        + (f"the steps up to {tr['lead_in_s']:g} s before each expert greeting as lead-in "
+           "samples (how to greet only; `train-bc --lead-in`), " if tr.get("lead_in_s") else "")
+        + f"{tr['processes']} processes; {tr['train_samples_per_epoch']} samples per epoch, "
         f"{tr['wall_seconds'] / 60:.0f} min ({tr['samples_per_second']:.0f} samples/s); best "
         f"epoch {tr['best_epoch']} by validation trigger AP ({tr['best_val_trigger_ap']:.3f}).",
         "- **Operating point**: the trigger threshold H of each lobby is the max-F1 threshold on "

@@ -44,21 +44,26 @@ def check_dataset(out: Path, d: Path, episodes: int, first_seed: int,
 
 
 def check_run(out: Path, run: Path, epochs: int, seed: int,
-              lr_schedule: str = "constant", lr: float | None = None) -> None:
+              lr_schedule: str = "constant", lr: float | None = None,
+              lead_in: float = 0.0) -> None:
     """Refuse the finished training run ``run`` (under ``out``) unless trained as asked.
 
     ``lr_schedule``: :attr:`policies.train.bc.BCConfig.lr_schedule`; runs made before it
     existed trained at a constant rate. ``lr``: Adam's (peak) rate; None: not checked.
+    ``lead_in``: :func:`policies.train.runs.train_run`'s (runs made before it had none).
     """
     if not (run / "manifest.json").is_file():
         return
-    trained = read_manifest(run)["bc_config"]
+    manifest = read_manifest(run)
+    trained = manifest["bc_config"]
     _refuse(out, f"run {run.name!r}", "epochs", trained["epochs"], epochs)
     _refuse(out, f"run {run.name!r}", "seed", trained["seed"], seed)
     _refuse(out, f"run {run.name!r}", "lr_schedule", trained.get("lr_schedule", "constant"),
             lr_schedule)
     if lr is not None:
         _refuse(out, f"run {run.name!r}", "lr", trained["lr"], lr)
+    _refuse(out, f"run {run.name!r}", "lead_in", float(manifest.get("lead_in_s", 0.0)),
+            float(lead_in))
 
 
 def check_video_run(out: Path, run: Path, epochs: int, seed: int) -> None:

@@ -494,7 +494,8 @@ def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset
                                                         if group.world > 1 else None),
                             worker_init_fn=_seed_worker if cfg.num_workers else None)
         model.train()
-        sums = torch.zeros(6, dtype=torch.float64)  # loss, trigger, action, target, correct, n
+        # loss, trigger, action, target, correct, decisions (samples less lead-ins), samples
+        sums = torch.zeros(7, dtype=torch.float64)
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False,
                    disable=not show)
         steps = len(loader)  # the same on every process: each takes a share of every batch
@@ -515,19 +516,23 @@ def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset
             if cfg.grad_clip is not None:
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             opt.step()
-            b = int(output.trigger_logit.shape[0])
+            # Lead-in samples train no trigger: they are not counted as decisions here.
+            decision = (batch["lead_in"] == 0) if "lead_in" in batch else None
+            rows = int(output.trigger_logit.shape[0])
+            b = rows if decision is None else int(decision.sum())
             whole = b if totals is None else float(totals[0])
             with torch.no_grad():
-                correct = int(((output.trigger_logit >= 0) == (batch["trigger"] > 0.5)).sum())
+                hit = (output.trigger_logit >= 0) == (batch["trigger"] > 0.5)
+                correct = int((hit if decision is None else hit & decision).sum())
             # This process's share of the batch means (they add up over the group).
             sums += torch.tensor([float(parts["total"]) * whole, float(parts["trigger"]) * whole,
                                   float(parts["action"]) * whole,
-                                  float(parts["target"]) * whole, correct, b],
+                                  float(parts["target"]) * whole, correct, b, rows],
                                  dtype=torch.float64)
             bar.set_postfix(loss=f"{float(parts['total']):.3f}")
         group.all_sum(sums)
         train_time = time.perf_counter() - t0
-        n = int(sums[5])
+        n, rows_seen = int(sums[5]), int(sums[6])
         entry: dict[str, Any] = {
             "epoch": epoch,
             "train_loss": float(sums[0]) / max(n, 1),
@@ -535,9 +540,9 @@ def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset
             "train_action": float(sums[2]) / max(n, 1),
             "train_target": float(sums[3]) / max(n, 1),
             "train_trigger_acc": float(sums[4]) / max(n, 1),
-            "train_samples": n,
+            "train_samples": rows_seen,
             "train_time_s": train_time,
-            "train_samples_per_s": n / train_time if train_time > 0 else float("nan"),
+            "train_samples_per_s": rows_seen / train_time if train_time > 0 else float("nan"),
         }
         if val_dataset is not None:
             val = evaluate(model, val_dataset, batch_size=val_bs,

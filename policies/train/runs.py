@@ -115,7 +115,7 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
               action_targets: str = "expert", overwrite: bool = False,
               in_progress: bool = False, max_episodes: int | None = None,
               processes: int | None = None, encoder: str = "transformer",
-              lr_schedule: str = "constant") -> dict[str, Any]:
+              lr_schedule: str = "constant", lead_in: float = 0.0) -> dict[str, Any]:
     """Behaviour-clone TFVT on the union of ``data`` directories; return the manifest.
 
     ``out`` must be missing or empty unless ``resume`` (continue from ``out/last.pt``) or
@@ -141,6 +141,10 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
     baseline of Table I, same tokens, heads and loss).
 
     ``lr_schedule``: :attr:`policies.train.bc.BCConfig.lr_schedule` (``lr`` is its peak).
+
+    ``lead_in``: seconds; the training epochs also hold the steps this long before each expert
+    trigger, which teach *how* to greet only (:class:`envs.dataset.WindowSamples`); 0 = none,
+    as the paper. Validation never holds them, so the kept checkpoint is chosen as before.
 
     ``max_episodes``: use only the first ``max_episodes`` episodes (by seed) of each dataset,
     split by :func:`nested_split` (not :func:`envs.dataset.split_by_seed`), so that runs with
@@ -191,7 +195,7 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
         # Packed features: a window's valid tokens only (a dense one is ~91% padding).
         train_sets.append(WindowSamples(ds, tr, history, balanced=True, seed=seed,
                                         negatives_per_positive=negatives_per_positive,
-                                        packed_features=True))
+                                        packed_features=True, lead_in=lead_in))
         val_sets.append(WindowSamples(ds, va, history, balanced=True, seed=seed + 1,
                                       negatives_per_positive=VAL_NEGATIVES_PER_POSITIVE,
                                       packed_features=True))
@@ -235,7 +239,7 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
         "features": next(iter(kinds)),
         "lobby_sim_version": __version__, "torch_version": torch.__version__,
         "train_samples_per_epoch": len(train_ds), "val_samples": len(val_ds),
-        "negatives_per_positive": negatives_per_positive,
+        "negatives_per_positive": negatives_per_positive, "lead_in_s": float(lead_in),
         "max_episodes": None if max_episodes is None else int(max_episodes),
         "split": "split_by_seed" if max_episodes is None else "nested",
         "best_epoch": result["best_epoch"], "best_val_trigger_ap": result["best_value"],

@@ -95,8 +95,8 @@ def score_steps(model: TFVT, ds: EpisodeDataset, shards: Sequence[int], batch_si
             "actor_pick": np.concatenate(picks), "argmax_action": np.concatenate(best)}
 
 
-def _validation_sets(run: Path, manifest: dict[str, Any], scenario: str | None
-                     ) -> tuple[list[tuple[EpisodeDataset, list[int]]], str]:
+def validation_sets(run: Path, manifest: dict[str, Any], scenario: str | None
+                    ) -> tuple[list[tuple[EpisodeDataset, list[int]]], str]:
     """The validation datasets and shards a threshold for ``scenario`` is chosen on.
 
     Returns:
@@ -185,25 +185,43 @@ def validation_thresholds(model: TFVT, run: str | os.PathLike[str],
     for scenario, score in requests:
         if score not in SCORES:
             raise ValueError(f"score: expected one of {SCORES}, got {score!r}")
-        sets, what = _validation_sets(run, manifest, scenario)
+        sets, what = validation_sets(run, manifest, scenario)
         s_all, y_all = [], []
         for ds, shards in sets:
             key = (str(ds.root), tuple(shards))
             if key not in scored:
                 scores = score_steps(model, ds, shards)
-                idx = sample_index(ds, shards)
-                pairs = np.concatenate([idx.positives, idx.negatives])
-                scored[key] = (scores, step_rows(scores, pairs), np.r_[
-                    np.ones(len(idx.positives)), np.zeros(len(idx.negatives))])
+                scored[key] = (scores, *labelled_rows(scores, ds, shards))
             scores, rows, labels = scored[key]
             s_all.append(scores[score][rows])
             y_all.append(labels)
-        s, y = np.concatenate(s_all), np.concatenate(y_all)
-        if not y.sum():
-            raise RunError(f"{run / MANIFEST}: {what} hold no expert trigger (expected at "
-                           "least one to choose a max-F1 threshold on)")
-        out.append(float(max_f1_threshold(s, y)[0]))
+        out.append(max_f1_on(np.concatenate(s_all), np.concatenate(y_all), run, what))
     return out
+
+
+def labelled_rows(scores: dict[str, np.ndarray], ds: EpisodeDataset, shards: Sequence[int]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of ``scores`` (:func:`score_steps` over ``shards``) at the paper's samples, labels.
+
+    The samples are every positive and every negative (:func:`envs.dataset.sample_index`);
+    returns (rows into the scores, their 0/1 trigger labels).
+    """
+    idx = sample_index(ds, shards)
+    pairs = np.concatenate([idx.positives, idx.negatives])
+    return step_rows(scores, pairs), np.r_[np.ones(len(idx.positives)),
+                                           np.zeros(len(idx.negatives))]
+
+
+def max_f1_on(s: np.ndarray, y: np.ndarray, run: Path, what: str) -> float:
+    """The max-F1 threshold of scores ``s`` against labels ``y`` (``what``: of ``run``).
+
+    Raises:
+        RunError: when ``y`` holds no positive (max F1 is undefined then).
+    """
+    if not y.sum():
+        raise RunError(f"{run / MANIFEST}: {what} hold no expert trigger (expected at "
+                       "least one to choose a max-F1 threshold on)")
+    return float(max_f1_threshold(s, y)[0])
 
 
 def threshold_source(run: str | os.PathLike[str], scenario: str | None = None,
@@ -213,7 +231,7 @@ def threshold_source(run: str | os.PathLike[str], scenario: str | None = None,
     manifest = read_manifest(run) if manifest is None else manifest
     if "threshold_source" in manifest:  # a pretrained model's run: chosen before it shipped
         return str(manifest["threshold_source"])
-    return _validation_sets(run, manifest, scenario)[1]
+    return validation_sets(run, manifest, scenario)[1]
 
 
 CACHE_FORMAT = 2

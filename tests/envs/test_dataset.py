@@ -165,6 +165,40 @@ def test_sampling_positives_negatives_and_split(dataset):
     assert set(tr).isdisjoint(va) and sorted(tr + va) == [0, 1, 2]
 
 
+def test_lead_in_steps_precede_a_trigger_and_carry_its_action(dataset):
+    ds = EpisodeDataset(dataset)
+    assert len(sample_index(ds).lead_ins) == 0  # none unless asked for (the paper's sampling)
+    idx = sample_index(ds, lead_in=1.0)
+    want = set()
+    for i, sh in enumerate(ds.shards):
+        e, t, busy = np.asarray(sh["expert"][:, 0]), np.asarray(sh["time"]), sh["busy"]
+        trig_steps = np.flatnonzero(e > 0)
+        for step in range(sh.steps):
+            later = trig_steps[trig_steps > step]
+            if e[step] == 0 and not busy[step] and later.size and t[later[0]] - t[step] <= 1.0:
+                want.add((i, step, int(later[0])))
+    assert len(want) > 0
+    assert {tuple(x) for x in idx.lead_ins.tolist()} == want
+    plain = WindowSamples(ds, None, 10, balanced=True, seed=0)
+    train = WindowSamples(ds, None, 10, balanced=True, seed=0, lead_in=1.0)
+    assert len(train) == len(plain) + len(want)
+    np.testing.assert_array_equal(train.items[:len(plain)], plain.items)  # the same draws
+    leads = [k for k in range(len(train)) if train[k]["lead_in"] == 1.0]
+    assert len(leads) == len(want)
+    for k in leads[:5]:
+        sample = train[k]
+        shard, step = (int(v) for v in train.items[k])
+        trigger_step = next(w[2] for w in want if w[:2] == (shard, step))
+        assert sample["step"] == step  # its own window ...
+        np.testing.assert_array_equal(sample["mask"], ds.window(shard, step, 10)["mask"])
+        # ... the coming trigger's action, but neither its trigger nor its target bits.
+        assert sample["action"] == ds.labels(shard, trigger_step)["action"] > 0
+        assert sample["trigger"] == 0.0 and not sample["targets"].any()
+    assert all(train[k]["lead_in"] == 0.0 for k in range(len(plain)))
+    with pytest.raises(ValueError, match="lead_in"):
+        WindowSamples(ds, None, 10, balanced=True, lead_in=-1.0)
+
+
 def test_parallel_workers_and_lobbies_give_the_same_shards(tmp_path, dataset):
     # The fixture ran its 3 episodes as 3 lobbies of one vector env; 2 workers split them
     # into tasks of 2 and 1; lobbies=1 runs each episode in a single env.

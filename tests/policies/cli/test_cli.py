@@ -52,6 +52,27 @@ def test_generate_train_evaluate_round_trip(tmp_path, capsys):
     assert main(["evaluate", "--run", str(run), "--data", str(test)]) == 0
     out = capsys.readouterr().out
     assert "| trigger_only |" in out and "Event level" in out
+    # The run's own validation episodes: the same metrics, at the run's operating point.
+    from envs.dataset import EpisodeDataset
+    from policies.eval.offline import evaluate_validation
+    from policies.train.validation import operating_threshold
+
+    (val_seed,) = manifest["splits"][0]["val_seeds"]
+    assert main(["evaluate", "--run", str(run), "--validation"]) == 0
+    out = capsys.readouterr().out
+    assert f"validation episodes of a_lobby (seeds {val_seed}-{val_seed})" in out
+    assert "| trigger_only |" in out
+    res = evaluate_validation(run, progress=False)
+    assert list(res) == ["a_lobby"] and res["a_lobby"]["episodes"] == [val_seed]
+    assert res["a_lobby"]["threshold"] == pytest.approx(operating_threshold(run, "a_lobby"))
+    ds = EpisodeDataset(data)
+    expert = ds.shards[ds.seeds.index(val_seed)]["expert"][:, 0]
+    assert res["a_lobby"]["positives"] == int((expert > 0).sum()) > 0
+    for argv in (["evaluate", "--run", str(run)],
+                 ["evaluate", "--run", str(run), "--data", str(test), "--validation"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert "--data / --validation: expected exactly one" in err and "\n" not in err
 
 
 def test_dagger_round_relabels_learner_rollouts_with_the_expert(tmp_path):
@@ -77,3 +98,13 @@ def test_generate_self_memory_writes_a_v1_dataset_that_trains(tmp_path):
     # The extra keys ride along in the batches; training on the v0 keys is unaffected.
     assert main(["train-bc", "--data", str(data), "--out", str(run), "--epochs", "1",
                  "--batch-size", "8"]) == 0
+
+
+def test_make_pretrained_lead_in_defaults_to_the_recipe_and_refuses_nan(capsys):
+    from policies.cli.main import build_parser
+    from policies.experiments.make_pretrained import LEAD_IN
+
+    assert build_parser().parse_args(["make-pretrained"]).lead_in == LEAD_IN
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["make-pretrained", "--lead-in", "nan"])
+    assert "argument --lead-in: expected a finite number >= 0" in capsys.readouterr().err

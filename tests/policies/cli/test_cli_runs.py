@@ -58,6 +58,26 @@ def test_train_bc_lr_schedule_reaches_the_run_and_offers_every_schedule(made, tm
     assert tuple(option.choices) == LR_SCHEDULES
 
 
+def test_train_bc_lead_in_trains_more_samples_and_is_recorded(made, tmp_path, capsys):
+    data, _ = made
+    # Split seed 3 trains on the episode whose greetings come while the robot is idle.
+    runs = {}
+    for name, extra in (("plain", []), ("lead", ["--lead-in", "1.0"])):
+        assert main(["train-bc", "--data", str(data), "--out", str(tmp_path / name), "--epochs",
+                     "1", "--batch-size", "8", "--seed", "3", *extra]) == 0
+        runs[name] = json.loads((tmp_path / name / "manifest.json").read_text())
+    plain, made_with = runs["plain"], runs["lead"]
+    assert (plain["lead_in_s"], made_with["lead_in_s"]) == (0.0, 1.0)
+    # The same decisions, plus the steps before the expert's greetings; validation unchanged.
+    assert made_with["train_samples_per_epoch"] > plain["train_samples_per_epoch"]
+    assert made_with["val_samples"] == plain["val_samples"]
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["train-bc", "--data", str(data), "--out", str(tmp_path / "bad"), "--lead-in",
+              "-1"])
+    assert "argument --lead-in: expected a finite number >= 0, got -1" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
 
 def test_train_bc_refuses_an_existing_run_folder(made, tmp_path, capsys):
     data, run = made

@@ -43,6 +43,9 @@ def test_a_dataset_and_a_run_pass_at_their_settings_and_are_named_at_others(tmp_
     with pytest.raises(ValueError, match="its run 'run' has lr 0.0003, this command asks for "
                                          "0.0006"):
         check_run(tmp_path, run, 1, 3, lr=6e-4)
+    with pytest.raises(ValueError, match="its run 'run' has lead_in 0.0, this command asks for "
+                                         "1.0"):
+        check_run(tmp_path, run, 1, 3, lead_in=1.0)
 
 
 def test_make_pretrained_refuses_a_folder_of_other_episodes_before_any_work(tmp_path):

@@ -432,6 +432,44 @@ def test_soft_action_targets_are_the_expected_label_loss():
     assert math.isfinite(float(p_inf["action"]))
 
 
+def test_lead_in_samples_train_only_how_to_greet():
+    """A lead-in row adds the given-a-greeting CE of its label and nothing else."""
+    out = TFVTOutput(
+        trigger_logit=torch.tensor([0.5, -1.0, 3.0]),
+        target_logits=torch.tensor([[2.0, -1.0], [0.3, 0.1], [4.0, 4.0]]),
+        action_logits=torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, 0.0], [5.0, 0.5, -0.5]],
+                                   requires_grad=True),
+        pooled=torch.zeros(3, 4), target_mask=torch.ones(3, 2, dtype=torch.bool))
+    plain = {"trigger": torch.tensor([1.0, 0.0]), "action": torch.tensor([2, 0]),
+             "targets": torch.tensor([[1.0, 0.0], [0.0, 0.0]])}
+    first_two = out._replace(**{k: getattr(out, k)[:2] for k in
+                                ("trigger_logit", "target_logits", "action_logits", "pooled",
+                                 "target_mask")})
+    _, base = tfvt_loss(first_two, plain)
+    # Row 2 leads in to a greeting of action 1: its trigger and target logits are ignored.
+    labels = {"trigger": torch.tensor([1.0, 0.0, 0.0]), "action": torch.tensor([2, 0, 1]),
+              "targets": torch.tensor([[1.0, 0.0], [0.0, 0.0], [0.0, 0.0]]),
+              "lead_in": torch.tensor([0.0, 0.0, 1.0])}
+    total, parts = tfvt_loss(out, labels)
+    assert float(parts["trigger"]) == pytest.approx(float(base["trigger"]), rel=1e-6)
+    assert float(parts["target"]) == pytest.approx(float(base["target"]), rel=1e-6)
+    given_greeting = -(0.5 - math.log(math.exp(0.5) + math.exp(-0.5)))  # NULL left out
+    assert float(parts["action"]) == pytest.approx(float(base["action"]) + given_greeting / 2,
+                                                   rel=1e-6)
+    total.backward()
+    assert float(out.action_logits.grad[2, 0]) == 0.0  # the NULL logit: when, not how
+    assert out.action_logits.grad[2, 1:].abs().sum() > 0
+    # The same with soft targets: the label's row over the non-NULL actions.
+    choices = torch.tensor([[1.0, 0, 0], [0, 0.5, 0.5], [0, 0.5, 0.5]])
+    _, soft = tfvt_loss(out, labels, action_choices=choices)
+    _, soft_base = tfvt_loss(first_two, plain, action_choices=choices)
+    lse = math.log(math.exp(0.5) + math.exp(-0.5))
+    want = float(soft_base["action"]) + (0.5 * (lse - 0.5) + 0.5 * (lse + 0.5)) / 2
+    assert float(soft["action"]) == pytest.approx(want, rel=1e-6)
+    # What data-parallel parts divide by: the lead-in is not a sample.
+    assert loss_counts(out, labels).tolist() == [2.0, 1.0, 2.0]
+
+
 def test_take_rows_gradient_equals_index_select():
     from policies.model.packing import take_rows
 
