@@ -854,8 +854,8 @@ class WindowSamples:
         lead_in: seconds; every epoch also holds each step at most this long before an expert
             trigger (:func:`sample_index`), labelled with that trigger's action (no target:
             its slots are another frame's) and ``lead_in = 1``: the loss trains only *how* to
-            greet on them
-            (:func:`policies.model.losses.tfvt_loss`), never *when*. 0: none (the paper).
+            greet on them, never *when* (:func:`policies.model.losses.tfvt_loss`). 0: none
+            (the paper).
     """
 
     def __init__(self, ds: EpisodeDataset, shards: Sequence[int] | None, history: int,

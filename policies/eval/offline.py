@@ -188,11 +188,14 @@ def evaluate_validation(run: str | os.PathLike[str], progress: bool = True
                   for ds, shards in sets]
         labelled = [labelled_rows(scores, ds, shards) for ds, shards, scores in scored]
         y = np.concatenate([labels for _, labels in labelled])
-        h = {score: max_f1_on(np.concatenate([scores[score][rows] for (_, _, scores), (rows, _)
-                                              in zip(scored, labelled)]), y, run, what)
-             for score in SCORES}
+        thresholds = {}
+        for score in SCORES:  # over the lobby's validation sets together, as operating points
+            s = np.concatenate([scores[score][rows]
+                                for (_, _, scores), (rows, _) in zip(scored, labelled)])
+            thresholds[score] = max_f1_on(s, y, run, what)
         for ds, shards, scores in scored:
-            res = offline_metrics(scores, ds, h["trigger"], library, what, h["actor"])
+            res = offline_metrics(scores, ds, thresholds["trigger"], library, what,
+                                  thresholds["actor"])
             res["episodes"] = [ds.seeds[i] for i in shards]
             name = str(scenario) if len(sets) == 1 else f"{scenario} ({ds.root.name})"
             out[name] = res

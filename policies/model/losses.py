@@ -21,7 +21,9 @@
   or target term and do not count as samples, so every other term is what it was without them.
   The greedy online policy picks its category from exactly that conditional distribution
   (:mod:`policies.model.inference`), and a visitor's intention shows for a while before the
-  expert greets, so the category gets several labelled views per greeting instead of one;
+  expert greets, so the category gets several labelled views per greeting instead of one
+  (tried for the shipped model at 1 s: better offline, worse online, so it is off by default;
+  docs/pretrained.md);
 * the target BCE is masked by y (only positives say whom to greet) and taken over the valid
   *person* slots of the latest frame, averaged over those (sample, slot) pairs. (The public code
   averages its object loss over all tokens incl. padding and does not mask it by y; eq. 8 and the
@@ -104,10 +106,10 @@ def tfvt_loss(output: TFVTOutput, labels: Mapping[str, Tensor], trigger_weight: 
             the cross-entropy against row ``a`` instead of the one-hot label ``a``.
         totals: optional (3,) counts of the *whole* batch when this is one part of it (data-
             parallel training, :mod:`policies.train.data_parallel`): samples (lead-ins not
-            counted), positives, and
-            labelled (sample, person slot) pairs. Each term is then this part's sum divided by
-            the whole batch's count, so the parts' losses (and gradients) add up to the whole
-            batch's. None: this batch's own counts (the plain means).
+            counted), positives, and labelled (sample, person slot) pairs. Each term is then
+            this part's sum divided by the whole batch's count, so the parts' losses (and
+            gradients) add up to the whole batch's. None: this batch's own counts (the plain
+            means).
 
     Returns:
         ``(total, parts)``: the scalar loss to minimise and a dict of detached scalars
