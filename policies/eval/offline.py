@@ -125,15 +125,26 @@ def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
     return res
 
 
-def evaluate_run(run: str | os.PathLike[str], data: str | os.PathLike[str],
-                 write: bool = True, progress: bool = True) -> dict[str, Any]:
-    """Evaluate a BC run on a test dataset; write ``RUN/eval_<data>.md`` and a PR curve PNG."""
-    run = check_complete(resolve_run(run))  # `pretrained`: the shipped model
+def _open_run(run: str | os.PathLike[str]) -> tuple[Path, dict[str, Any], ActionLibrary, TFVT]:
+    """A finished BC run's folder, manifest, action library and best model (in eval mode).
+
+    ``run`` may be ``pretrained``, the shipped model.
+
+    Raises:
+        RunError: the run is incomplete or has no ``best.pt``.
+    """
+    run = check_complete(resolve_run(run))
     manifest = read_manifest(run)
     library = run_library(run, manifest)
     if not (run / "best.pt").is_file():
         raise RunError(f"--run {run}: no best.pt (expected a train-bc run directory)")
-    model = TFVT.from_checkpoint(run / "best.pt").eval()
+    return run, manifest, library, TFVT.from_checkpoint(run / "best.pt").eval()
+
+
+def evaluate_run(run: str | os.PathLike[str], data: str | os.PathLike[str],
+                 write: bool = True, progress: bool = True) -> dict[str, Any]:
+    """Evaluate a BC run on a test dataset; write ``RUN/eval_<data>.md`` and a PR curve PNG."""
+    run, manifest, library, model = _open_run(run)
     ds = EpisodeDataset(data)
     if ds.feature_dim != model.config.feature_dim:
         raise DatasetError(f"--data {data}: features are {ds.feature_dim}-d, the model expects "
@@ -171,12 +182,7 @@ def evaluate_validation(run: str | os.PathLike[str], progress: bool = True
         RunError: as :func:`policies.train.validation.validation_sets` (no validation
             episodes, or their dataset is gone: the shipped model's are not shipped).
     """
-    run = check_complete(resolve_run(run))
-    manifest = read_manifest(run)
-    library = run_library(run, manifest)
-    if not (run / "best.pt").is_file():
-        raise RunError(f"--run {run}: no best.pt (expected a train-bc run directory)")
-    model = TFVT.from_checkpoint(run / "best.pt").eval()
+    run, manifest, library, model = _open_run(run)
     scenarios = dict.fromkeys(s["data"].get("scenario") for s in run_splits(run, manifest)
                               if s["val_seeds"])
     out: dict[str, dict[str, Any]] = {}
