@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from envs.dataset import DatasetError, EpisodeDataset, sample_index
+from envs.dataset import DatasetError, EpisodeDataset
 from lobby_sim.actions import CATEGORIES, ActionLibrary
 from lobby_sim.atomic_write import save_figure, save_json, save_text
 from policies.common.metrics import (
@@ -38,7 +38,6 @@ from policies.train.validation import (
     max_f1_on,
     operating_threshold,
     score_steps,
-    step_rows,
     threshold_source,
     validation_sets,
 )
@@ -69,10 +68,7 @@ def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
         ValueError: on a NaN or infinite threshold.
     """
     shards = sorted({int(s) for s in scores["items"][:, 0]})
-    idx = sample_index(ds, shards)
-    pairs = np.concatenate([idx.positives, idx.negatives])
-    rows = step_rows(scores, pairs)
-    y = np.r_[np.ones(len(idx.positives)), np.zeros(len(idx.negatives))]
+    rows, y = labelled_rows(scores, ds, shards)
     trig = scores["trigger"][rows]
     chosen_on = threshold_chosen_on
     if threshold is None:
@@ -81,8 +77,7 @@ def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
     elif not np.isfinite(threshold):
         raise ValueError(f"threshold: expected a finite number, got {threshold}")
     res: dict[str, Any] = {"threshold": float(threshold), "threshold_chosen_on": chosen_on,
-                           "positives": int(len(idx.positives)),
-                           "negatives": int(len(idx.negatives))}
+                           "positives": int(y.sum()), "negatives": int(len(y) - y.sum())}
     p, r, f = precision_recall_f1(trig, y, threshold)
     res["trigger_only"] = {"precision": p, "recall": r, "f1": f,
                            "ap": average_precision(trig, y), "ar": average_recall(trig, y)}
