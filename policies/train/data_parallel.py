@@ -26,9 +26,11 @@ import multiprocessing as mp
 import os
 import pickle
 import shutil
+import sys
 import tempfile
-import threading
+import time
 import traceback
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import timedelta
@@ -127,57 +129,128 @@ class Group:
             offset += n
 
 
-def _child(rank: int, world: int, store: str, payload: bytes, errors: Any) -> None:
-    """Entry point of a spawned rank: join the group, run ``fn(group, *args)``, leave."""
+class _Reports:
+    """What the spawned ranks tell rank 0: ready to join, task finished, or an error.
+
+    One queue (ranks put ``(rank, kind, detail)``); rank 0 drains it into the sets below.
+    """
+
+    def __init__(self, ctx: Any):
+        self.queue = ctx.SimpleQueue()
+        self.ready: set[int] = set()
+        self.finished: set[int] = set()
+        self.errors: dict[int, str] = {}
+
+    def put(self, rank: int, kind: str, detail: str = "") -> None:
+        """Report from a spawned rank (``kind``: "ready", "finished" or "error")."""
+        self.queue.put((rank, kind, detail))
+
+    def drain(self) -> _Reports:
+        """Take every report sent so far (rank 0)."""
+        while not self.queue.empty():
+            rank, kind, detail = self.queue.get()
+            if kind == "error":
+                self.errors[rank] = detail
+            else:
+                getattr(self, kind).add(rank)
+        return self
+
+    def first_error(self) -> str | None:
+        """The lowest failed rank's error and traceback, if any rank reported one."""
+        self.drain()
+        return self.errors[min(self.errors)] if self.errors else None
+
+
+def _leave_group(finished: bool) -> None:
+    """Leave the group; after a finished task, only once every rank has finished too.
+
+    The barrier keeps a rank from closing its connections while a peer's last collective may
+    still be sending to it (a crash in gloo's transport threads otherwise, seldom).
+    """
+    try:
+        if finished:
+            dist.barrier()
+    except RuntimeError:
+        pass  # a peer gone after its task: rank 0's _check_children says which and how
+    finally:
+        dist.destroy_process_group()
+
+
+def _child(rank: int, world: int, store: str, payload: bytes, reports: _Reports) -> None:
+    """Entry point of a spawned rank: join the group, run ``fn(group, *args)``, leave.
+
+    It reports "ready" once its task is unpickled (rank 0 joins only then) and "finished" once
+    the task has returned, before leaving the group; then it ends with ``os._exit(0)``: the
+    interpreter's own shutdown, which frees what gloo's threads still hold, once crashed a
+    finished rank (SIGABRT, "terminate called without an active exception").
+    """
     # Ctrl-C is rank 0's to handle (one line); it then stops this process. SIGTERM ends it.
     leave_stops_to_parent()
     torch.set_num_threads(1)
     try:
         fn, args = pickle.loads(payload)
+        reports.put(rank, "ready")
         dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank,
                                 world_size=world, timeout=TIMEOUT)
+        done = False
         try:
             fn(Group(rank, world), *args)
+            done = True
+            reports.put(rank, "finished")
         finally:
-            dist.destroy_process_group()
+            _leave_group(done)
     except BaseException as exc:  # noqa: BLE001 - reported to rank 0, then re-raised
-        errors.put(f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+        reports.put(rank, "error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}")
         raise
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 SPAWN_HINT = ("a script that trains with processes > 1 must start training under "
               "`if __name__ == \"__main__\":`, because spawn re-imports it in each process")
 
 
-def _join_group(store: str, world: int, children: Sequence[Any], errors: Any) -> None:
-    """Join the group as rank 0, or fail at once when a peer dies before it joins.
+def _join_group(store: str, world: int, children: Sequence[Any], reports: _Reports) -> None:
+    """Join the group as rank 0 once every peer is ready; fail at once if one dies first.
 
-    ``init_process_group`` would wait for a dead peer for the whole :data:`TIMEOUT` (30 min):
-    a peer that cannot unpickle its task, runs out of memory, or re-imports an unguarded script
-    under spawn never arrives. So rank 0 joins on a helper thread and watches the peers.
+    ``init_process_group`` would wait for a dead peer for the whole :data:`TIMEOUT` (30 min),
+    and cannot be called off: a peer that cannot unpickle its task, runs out of memory loading
+    it, or re-imports an unguarded script under spawn never arrives. So rank 0 waits for every
+    peer's "ready" (sent just before it joins), watching for deaths, and joins only then.
     """
-    failure: list[BaseException] = []
-
-    def join() -> None:
-        try:
-            dist.init_process_group("gloo", init_method=f"file://{store}", rank=0,
-                                    world_size=world, timeout=TIMEOUT)
-        except BaseException as exc:  # noqa: BLE001 - re-raised on the calling thread
-            failure.append(exc)
-
-    joiner = threading.Thread(target=join, name="bc-join-group", daemon=True)
-    joiner.start()
-    while joiner.is_alive():
-        joiner.join(timeout=0.2)
-        dead = [c for c in children if c.exitcode is not None]
-        if dead and joiner.is_alive():
+    while len(reports.drain().ready) < len(children):
+        dead = [c for rank, c in enumerate(children, start=1)
+                if c.exitcode is not None and rank not in reports.ready]
+        if dead:
             c = dead[0]
-            detail = (errors.get() if not errors.empty()
-                      else f"exit code {c.exitcode}; {SPAWN_HINT}")
+            detail = reports.first_error() or f"exit code {c.exitcode}; {SPAWN_HINT}"
             raise RuntimeError(f"data-parallel training: process {c.name} stopped before "
                                f"joining the group: {detail}")
-    if failure:
-        raise failure[0]
+        time.sleep(0.05)
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=0, world_size=world,
+                            timeout=TIMEOUT)
+
+
+def _check_children(children: Sequence[Any], reports: _Reports) -> None:
+    """Raise if a joined peer failed; warn if one that had finished its share crashed after.
+
+    Rank 0 holds the whole result once every rank has finished its task, so a peer that then
+    fails while leaving the group costs nothing: the run is kept, with a warning.
+    """
+    reports.drain()
+    for rank, c in enumerate(children, start=1):
+        if c.exitcode == 0:
+            continue
+        error = reports.first_error()
+        if error is not None:
+            raise RuntimeError(f"data-parallel training: process {c.name} failed: {error}")
+        if rank not in reports.finished:
+            raise RuntimeError(f"data-parallel training: process {c.name} failed: "
+                               f"exit code {c.exitcode}")
+        warnings.warn(f"data-parallel training: process {c.name} ended with exit code "
+                      f"{c.exitcode} after its share of the training was done; the result is "
+                      f"complete", RuntimeWarning, stacklevel=3)
 
 
 def run_parallel(world: int, fn: Callable[..., Any], args: tuple,
@@ -201,35 +274,36 @@ def run_parallel(world: int, fn: Callable[..., Any], args: tuple,
     tmp = tempfile.mkdtemp(prefix="lobby-sim-dp-")
     store = os.path.join(tmp, "store")
     ctx = mp.get_context("spawn")
-    errors = ctx.SimpleQueue()
+    reports = _Reports(ctx)
     # Plain pickle, not multiprocessing's: that one moves tensors to shared memory, so every
     # process would update the same parameters.
     payload = pickle.dumps((fn, args), protocol=pickle.HIGHEST_PROTOCOL)
-    children = [ctx.Process(target=_child, args=(r, world, store, payload, errors),
+    children = [ctx.Process(target=_child, args=(r, world, store, payload, reports),
                             daemon=True, name=f"bc-rank-{r}") for r in range(1, world)]
     old_threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         for c in children:
             c.start()
-        _join_group(store, world, children, errors)
+        _join_group(store, world, children, reports)
+        done = False
         try:
             result = fn(Group(0, world), *args, **main_kwargs)
+            done = True
         except Exception as exc:
             # A peer that failed first makes rank 0's collective fail: report the cause.
             for c in children:
                 c.join(timeout=10)
-            if not errors.empty():
+            error = reports.first_error()
+            if error is not None:
                 raise RuntimeError(f"data-parallel training: another process failed: "
-                                   f"{errors.get()}") from exc
+                                   f"{error}") from exc
             raise
         finally:
-            dist.destroy_process_group()
+            _leave_group(done)
         for c in children:
             c.join()
-            if c.exitcode != 0:
-                detail = errors.get() if not errors.empty() else f"exit code {c.exitcode}"
-                raise RuntimeError(f"data-parallel training: process {c.name} failed: {detail}")
+        _check_children(children, reports)
         return result
     finally:
         for c in children:

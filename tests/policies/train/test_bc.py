@@ -267,6 +267,35 @@ def test_a_process_that_dies_before_joining_fails_the_run_at_once(tmp_path):
     assert time.perf_counter() - t0 < 120
 
 
+def _finish_then_crash_in_rank_1(group, delay_s: float) -> int:
+    """A task every rank finishes; rank 1 then dies (SIGABRT) while it waits to leave."""
+    import threading
+
+    group.all_sum(torch.ones(3))
+    if group.rank == 1:
+        threading.Timer(delay_s, os.abort).start()
+    else:
+        time.sleep(4 * delay_s)  # rank 1 is in the leaving barrier when it dies
+    return group.rank
+
+
+def _crash_in_rank_1(group) -> int:
+    """A task rank 1 does not finish: it dies (SIGABRT) inside it."""
+    group.all_sum(torch.ones(3))
+    if group.rank == 1:
+        os.abort()
+    return group.rank
+
+
+def test_a_peer_that_dies_after_its_share_keeps_the_result_with_a_warning():
+    from policies.train.data_parallel import run_parallel
+
+    with pytest.warns(RuntimeWarning, match="bc-rank-1 ended with exit code -6 after its share"):
+        assert run_parallel(2, _finish_then_crash_in_rank_1, (0.5,)) == 0
+    with pytest.raises(RuntimeError, match="bc-rank-1 failed: exit code -6"):
+        run_parallel(2, _crash_in_rank_1, ())
+
+
 @pytest.mark.parametrize("epochs", [2, 3, 5])
 def test_loss_curve_ticks_only_whole_epochs(epochs):
     from policies.train.bc import loss_figure
