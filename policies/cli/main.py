@@ -459,10 +459,14 @@ def cmd_evaluate_online(args: argparse.Namespace) -> int:
         raise CliError(f"--episodes: expected at least 1, got {args.episodes}")
     if args.workers < 1:
         raise CliError(f"--workers: expected at least 1, got {args.workers}")
+    if not 0.0 <= args.category_confidence <= 1.0:
+        raise CliError(f"--category-confidence: expected a share in [0, 1], got "
+                       f"{args.category_confidence}")
     _, table = evaluate_online(args.policy, args.scenario, args.episodes, args.seed,
                                out_dir=args.out, overrides=_overrides(args.set),
                                threshold=args.threshold, command=_command_line(args),
-                               ray=args.ray, workers=args.workers)
+                               ray=args.ray, workers=args.workers,
+                               category_confidence=args.category_confidence)
     print(table)
     if args.out:
         print(f"\nwritten: {args.out}/online.md, online.png, online.json, manifest.json")
@@ -802,6 +806,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=50_000, help="first episode seed (held out)")
     p.add_argument("--threshold", type=float, default=None,
                    help="TFVT trigger threshold H (default: each run's own operating point)")
+    p.add_argument("--category-confidence", type=float, default=0.0, metavar="SHARE",
+                   help="TFVT policies hold a trigger until one action category holds this "
+                        "share of the action mass, in [0, 1] (default: 0, never hold: the "
+                        "paper's rule)")
     p.add_argument("--out", default=None,
                    help="directory for online.md / .png / .json and manifest.json "
                         "(default: none, print the table only)")

@@ -26,13 +26,16 @@ INFERENCE_THREADS = 1
 the other core is busy OpenMP's waiting makes a decision 20x slower (17 ms vs 400 ms seen)."""
 
 
-def make_policy(name: str, env, seed: int, threshold: float | None = None, device: str = "cpu"
-                ) -> tuple[Policy, Callable[[], None]]:
+def make_policy(name: str, env, seed: int, threshold: float | None = None, device: str = "cpu",
+                category_confidence: float = 0.0) -> tuple[Policy, Callable[[], None]]:
     """A policy by name (expert, reactive, random, silent, pretrained) or run directory; its hook.
 
     ``silent`` never starts an action: what a policy collapsed to never greeting earns.
 
     ``pretrained`` is the TFVT shipped with the package (:mod:`policies.train.pretrained`).
+    A TFVT policy greets greedily by category at ``threshold`` (None: the run's own operating
+    point); with ``category_confidence`` > 0 it holds a trigger until one category holds that
+    share of the action mass (:func:`policies.model.inference.decide`).
 
     The hook starts an episode: ``reset_hook(episode_seed)`` also reseeds the policy's own
     randomness from that episode's seed, so an episode's actions depend on its seed only (not
@@ -95,7 +98,8 @@ def make_policy(name: str, env, seed: int, threshold: float | None = None, devic
     def tfvt_policy(e, info):
         obs = e._obs()
         return decide(model, obs, mode="trigger_only", threshold=threshold,
-                      target_threshold=0.5, greedy=True, groups=groups)
+                      target_threshold=0.5, greedy=True, groups=groups,
+                      category_confidence=category_confidence)
 
     return tfvt_policy, (lambda episode_seed=None: None)
 

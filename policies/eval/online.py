@@ -123,15 +123,16 @@ worker runs many episodes of one policy, and a model is loaded once per worker."
 
 def _episode_task(args: tuple) -> tuple[str, dict[str, Any]]:
     """One episode as an executor task: ``(policy name, its counts)``."""
-    policy_name, scenario, overrides, threshold, seed = args
+    policy_name, scenario, overrides, threshold, confidence, seed = args
     stamp = [] if policy_name in BUILTIN else [  # a checkpoint rewritten since: load it again
         (p.name, p.stat().st_mtime_ns) for p in sorted(Path(policy_name).glob("*.pt"))]
-    key = json.dumps([policy_name, str(scenario), overrides, threshold, stamp],
+    key = json.dumps([policy_name, str(scenario), overrides, threshold, confidence, stamp],
                      sort_keys=True, default=str)
     if key not in _TASK_CACHE:
         _TASK_CACHE.clear()
         env = _episode_env(policy_name, scenario, overrides)
-        _TASK_CACHE[key] = (env, *make_policy(policy_name, env, seed, threshold))
+        _TASK_CACHE[key] = (env, *make_policy(policy_name, env, seed, threshold,
+                                              category_confidence=confidence))
     env, policy, reset_hook = _TASK_CACHE[key]
     return policy_name, run_episode(env, policy, reset_hook, seed)
 
@@ -149,8 +150,12 @@ def _resolved_threshold(policy_name: str, scenario: str, overrides: dict | None,
 
 def run_many(policies: list[str], scenario: str, episodes: int, seed: int,
              overrides: dict | None = None, threshold: float | None = None,
-             progress: bool = False, executor=None) -> dict[str, list[dict[str, Any]]]:
+             progress: bool = False, executor=None, category_confidence: float = 0.0
+             ) -> dict[str, list[dict[str, Any]]]:
     """Every policy on the same seeded episodes, one task per (policy, episode).
+
+    ``category_confidence`` is the TFVT policies' (:func:`policies.model.inference.decide`):
+    a trigger waits until one category holds that share of the action mass (0: never waits).
 
     Each episode depends on its seed only (:func:`run_episode`), so the counts are the same
     whether the tasks run here or on an executor (:mod:`envs.executors`, e.g. Ray).
@@ -164,7 +169,8 @@ def run_many(policies: list[str], scenario: str, episodes: int, seed: int,
 
     thresholds = {name: _resolved_threshold(name, scenario, overrides, threshold)
                   for name in policies}
-    jobs = [(name, scenario, dict(overrides or {}), thresholds[name], seed + ep)
+    jobs = [(name, scenario, dict(overrides or {}), thresholds[name], category_confidence,
+             seed + ep)
             for name in policies for ep in range(episodes)]
     out: dict[str, list[dict[str, Any]]] = {name: [] for name in policies}
     executor = executor or SerialExecutor()
@@ -350,11 +356,14 @@ def evaluate_online(policies: list[str], scenario: str, episodes: int, seed: int
                     out_dir: str | os.PathLike[str] | None = None,
                     overrides: dict | None = None, threshold: float | None = None,
                     progress: bool = True, command: str = "", ray: str | None = None,
-                    workers: int = 1) -> tuple[dict[str, dict[str, tuple]], str]:
+                    workers: int = 1, category_confidence: float = 0.0
+                    ) -> tuple[dict[str, dict[str, tuple]], str]:
     """Run each policy on the same seeded episodes; write table, chart, raw results, manifest.
 
     ``threshold`` None lets each run act at its own operating point
-    (:func:`policies.eval.agents.run_threshold`); ``command`` is recorded in the manifest.
+    (:func:`policies.eval.agents.run_threshold`); ``category_confidence`` is the TFVT
+    policies' hold while unsure how to greet (:func:`run_many`); ``command`` is recorded in the
+    manifest.
     With ``ray`` (a Ray address, ``"local"`` to start a local cluster; :mod:`envs.executors`)
     each (policy, episode) is one Ray task; the results are the same as without, and the same
     with ``workers`` processes (each episode depends on its seed alone).
@@ -363,7 +372,7 @@ def evaluate_online(policies: list[str], scenario: str, episodes: int, seed: int
 
     with make_executor(workers, ray) as executor:
         raw = run_many(policies, scenario, episodes, seed, overrides, threshold, progress,
-                       executor)
+                       executor, category_confidence)
     results, named = {}, {}
     for name, eps in raw.items():
         short = Path(name).name if name not in BUILTIN else name
@@ -387,5 +396,6 @@ def evaluate_online(policies: list[str], scenario: str, episodes: int, seed: int
             policies=[{"name": name, "run": None if name in BUILTIN else
                        str(resolve_run(name).resolve())} for name in policies],
             threshold=threshold if threshold is not None else "each run's own",
+            category_confidence=category_confidence,
             outputs=["online.md", "online.json", "online.png"]))
     return results, table

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from policies.model.action_groups import ActionGroups, greedy_by_category
+from policies.model.action_groups import ActionGroups, category_mass, greedy_by_category
 from policies.model.tfvt import TFVT, TFVTOutput
 
 __all__ = ["MODES", "argmax_action", "decide", "run_model", "sample_top_k", "to_batch", "uniforms",
@@ -177,7 +177,8 @@ def decide(model: TFVT, obs: Mapping[str, Any], mode: str = "trigger_actor",
            threshold: float = 0.5, target_threshold: float = 0.5, top_k: int = 5,
            generator: torch.Generator | np.random.Generator | int | None = None,
            greedy: bool = False, trim: bool | str = True,
-           groups: ActionGroups | None = None) -> np.ndarray:
+           groups: ActionGroups | None = None,
+           category_confidence: float = 0.0) -> np.ndarray:
     """Choose env actions for a batch of observations (vector envs) or one observation.
 
     Args:
@@ -193,6 +194,9 @@ def decide(model: TFVT, obs: Mapping[str, Any], mode: str = "trigger_actor",
         trim: passed to :meth:`TFVT.forward`.
         groups: the actions' categories and salutations (:func:`action_groups`); with
             ``greedy`` the pick is decoded by category first (:func:`greedy_by_category`).
+        category_confidence: a trigger waits until the most probable category holds at least
+            this share of the non-NULL action mass (0: never waits, the paper's rule): the
+            robot holds off while it is unsure *how* to greet. Needs ``groups``.
 
     Returns:
         int64 array (B, 1 + M) for a batched input, (1 + M,) for a single one:
@@ -201,6 +205,11 @@ def decide(model: TFVT, obs: Mapping[str, Any], mode: str = "trigger_actor",
     """
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; choose from {MODES}")
+    if not 0.0 <= category_confidence <= 1.0:
+        raise ValueError(f"category_confidence: expected a share in [0, 1], got "
+                         f"{category_confidence}")
+    if category_confidence > 0 and groups is None:
+        raise ValueError("category_confidence: needs groups (the actions' categories)")
     batch, batched = to_batch(obs, next(model.parameters()).device)
     out = _forward(model, batch, trim)
     logits = out.action_logits.float()
@@ -216,6 +225,10 @@ def decide(model: TFVT, obs: Mapping[str, Any], mode: str = "trigger_actor",
         fire = action != 0
         if mode == "trigger_actor":
             fire = fire & (p_trigger >= threshold)
+
+    if category_confidence > 0:
+        share = category_mass(without_null(logits), groups).max(dim=1).values
+        fire = fire & (share >= category_confidence)
 
     persons = out.target_mask
     fire = fire & persons.any(dim=1)

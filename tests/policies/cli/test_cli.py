@@ -31,6 +31,8 @@ def test_simulate_prints_a_summary_table(capsys):
     (["finetune", "--run", "R", "--steps", "8", "--out", "F", "--kl-coef", "0.1",
       "--kl-coef-min", "0.2"], "--kl-coef-min"),
     (["evaluate-online", "--policy", "reactive", "--workers", "0"], "--workers"),
+    (["evaluate-online", "--policy", "reactive", "--category-confidence", "1.5"],
+     "--category-confidence"),
 ])
 def test_bad_input_exits_2_with_one_line(argv, needle, capsys):
     assert main(argv) == 2

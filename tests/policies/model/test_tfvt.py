@@ -629,6 +629,31 @@ def test_greedy_by_category_takes_the_category_with_most_mass():
     assert np.array_equal(by_cat[fired, 0], want[fired])
 
 
+def test_category_confidence_holds_a_trigger_until_one_category_dominates():
+    from policies.model.action_groups import ActionGroups, category_mass
+    from policies.model.inference import without_null
+
+    model = make_model()
+    obs = make_obs(8, seed=5)
+    groups = ActionGroups(torch.arange(K + 1) % 3, torch.zeros(K + 1, dtype=torch.long))
+    with torch.no_grad():
+        logits = model(obs).action_logits
+    share = category_mass(without_null(logits), groups).max(dim=1).values.numpy()
+    always = decide(model, obs, mode="trigger_only", threshold=0.0, greedy=True, groups=groups)
+    cut = float(np.median(share))
+    held = decide(model, obs, mode="trigger_only", threshold=0.0, greedy=True, groups=groups,
+                  category_confidence=cut)
+    # Rows whose top category holds less than the cut wait (all zeros); the others act as before.
+    sure = share >= cut
+    assert 0 < sure.sum() < len(share)
+    assert np.array_equal(held[sure], always[sure])
+    assert np.all(held[~sure] == 0) and np.any(always[~sure, 0] != 0)
+    with pytest.raises(ValueError, match="category_confidence: needs groups"):
+        decide(model, obs, greedy=True, category_confidence=0.5)
+    with pytest.raises(ValueError, match=r"category_confidence: expected a share in \[0, 1\]"):
+        decide(model, obs, greedy=True, groups=groups, category_confidence=1.5)
+
+
 def test_top_k_sampling_never_picks_an_excluded_action():
     from policies.model.inference import argmax_action, sample_top_k
 

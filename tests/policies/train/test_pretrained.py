@@ -118,6 +118,18 @@ def test_the_shipped_model_serves_more_visitors_than_the_reactive_policy():
 
 
 @shipped
+def test_a_category_confidence_the_model_never_reaches_holds_every_greeting(tmp_path):
+    """The online study's hold reaches the TFVT policy, and its manifest records it."""
+    from policies.eval.online import evaluate_online
+
+    held, _ = evaluate_online([PRETRAINED], "a_lobby", 2, 95_000, out_dir=tmp_path,
+                              progress=False, category_confidence=1.0)
+    (summary,) = held.values()
+    assert summary["greetings"][0] == 0 and summary["receptive_visitors"][0] > 0
+    assert json.loads((tmp_path / "manifest.json").read_text())["category_confidence"] == 1.0
+
+
+@shipped
 def test_finetune_starts_from_the_shipped_model(tmp_path):
     from policies.train.finetune import finetune
 
