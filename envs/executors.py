@@ -7,7 +7,8 @@ the results as they finish; the caller writes them, so what lands on disk does n
 where the tasks ran.
 
 * :class:`SerialExecutor`: one after the other, in this process.
-* :class:`ProcessExecutor`: a ``spawn`` process pool on this machine (``--workers W``).
+* :class:`ProcessExecutor`: ``spawn`` worker processes on this machine (``--workers W``), a
+  pipe each.
 * :class:`RayExecutor`: one Ray task per item on a Ray cluster (``--ray [ADDRESS]``): a local
   one it starts, ``auto`` (the cluster this machine is part of, e.g. after ``ray start --head``)
   or ``HOST:PORT`` / ``ray://HOST:PORT``. A task whose worker dies (killed, preempted, out of
@@ -22,7 +23,7 @@ import os
 import socket
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 LOCAL = "local"
 """The address meaning "start a local Ray cluster" (what ``--ray`` without ADDRESS gives)."""
@@ -145,6 +146,14 @@ class SerialExecutor:
 class ProcessExecutor(SerialExecutor):
     """A pool of ``workers`` spawned processes on this machine.
 
+    Each worker has a pipe of its own and takes one task at a time; nothing is shared between
+    workers. ``multiprocessing.Pool`` shares one task queue and its lock among them, so a worker
+    killed while it waits for a task (a SIGTERM to the job's process group, an out-of-memory
+    kill) dies holding that lock, and ``Pool.terminate`` then waits for it for ever: the job
+    hung instead of stopping. Here a worker that dies is seen at once: the job fails with
+    its exit code, or, when the signal that killed it reaches this process too, stops as that
+    signal says.
+
     Args:
         workers: processes (>= 1; one runs the tasks in this process).
     """
@@ -157,18 +166,101 @@ class ProcessExecutor(SerialExecutor):
         self.workers = workers
 
     def imap_unordered(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
-        """``fn(item)`` in the pool, yielded as each finishes (``fn`` must be picklable)."""
+        """``fn(item)`` in the pool, yielded as each finishes (``fn`` must be picklable).
+
+        An exception raised by ``fn`` is raised here (the worker's traceback in its notes).
+        """
         items = list(items)
         if self.workers == 1 or len(items) < 2:
             yield from super().imap_unordered(fn, items)
             return
         import multiprocessing as mp
+        from multiprocessing.connection import wait
 
-        # The workers leave Ctrl-C to the main process (leave_stops_to_parent); its exit ends
-        # the pool.
-        with mp.get_context("spawn").Pool(min(self.workers, len(items)),
-                                          initializer=leave_stops_to_parent) as pool:
-            yield from pool.imap_unordered(fn, items)
+        ctx = mp.get_context("spawn")
+        workers = []
+        for _ in range(min(self.workers, len(items))):
+            mine, theirs = ctx.Pipe()
+            proc = ctx.Process(target=_pool_worker, args=(fn, theirs), daemon=True)
+            proc.start()
+            theirs.close()
+            workers.append((proc, mine))
+        todo = iter(items)
+        try:
+            busy = {}
+            for proc, conn in workers:  # one task each to start
+                item = next(todo, _DONE)
+                if item is not _DONE:
+                    conn.send(item)
+                    busy[conn] = proc
+            while busy:
+                ready = wait([*busy, *(p.sentinel for p in busy.values())])
+                for conn in [c for c in busy if c in ready or busy[c].sentinel in ready]:
+                    proc = busy.pop(conn)
+                    try:  # a dead worker's pipe end is closed: EOF, once its answers are read
+                        ok, value = conn.recv()
+                    except EOFError:
+                        _worker_died(proc)
+                    if not ok:
+                        raise value
+                    item = next(todo, _DONE)
+                    if item is not _DONE:
+                        conn.send(item)
+                        busy[conn] = proc
+                    yield value
+        finally:
+            for proc, conn in workers:
+                conn.close()  # an idle worker ends when its pipe closes
+                if proc.is_alive():
+                    proc.terminate()
+                proc.join()
+
+
+_DONE = object()
+
+
+def _pool_worker(fn: Callable[[Any], Any], conn: Any) -> None:
+    """A :class:`ProcessExecutor` worker: ``fn`` of each item received, until the pipe closes.
+
+    A pipe closed or reset by the main process (the job is done, or stopping) ends the worker
+    quietly.
+    """
+    import traceback
+
+    leave_stops_to_parent()
+    try:
+        while True:
+            item = conn.recv()
+            try:
+                reply = (True, fn(item))
+            except Exception as exc:  # noqa: BLE001 - raised again in the main process
+                exc.add_note(f"in a worker process:\n{traceback.format_exc()}")
+                reply = (False, exc)
+            try:
+                conn.send(reply)
+            except OSError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - a result or error that does not pickle
+                conn.send((False, RuntimeError(f"a worker's result could not be sent back: "
+                                               f"{type(exc).__name__}: {exc}")))
+    except (EOFError, OSError):
+        return
+
+
+def _worker_died(proc: Any) -> NoReturn:
+    """Raise for a worker that ended without answering its task.
+
+    Killed by a signal sent to the whole process group (Ctrl-C is ignored by workers, so
+    SIGTERM): this process gets it too, and its handler, given a moment, stops the job as that
+    signal should, rather than this error.
+    """
+    import time
+
+    proc.join()
+    if proc.exitcode is not None and proc.exitcode < 0:
+        time.sleep(0.5)
+    raise RuntimeError(f"a worker process ended (exit code {proc.exitcode}) before it finished "
+                       "its task")
 
 
 def leave_stops_to_parent() -> None:
@@ -178,8 +270,9 @@ def leave_stops_to_parent() -> None:
     process alone stops, says in one line what was kept, and closes its workers (or its exit
     ends them), instead of a traceback from each worker. SIGTERM keeps (or, in a forked
     worker, gets back) its default, ending the worker at once: it is what a parent uses to
-    stop its workers (``Pool.terminate``), and a forked worker would otherwise inherit the
-    command line's handler (:func:`policies.cli.main.main`) and raise in its loop.
+    stop its workers (:class:`ProcessExecutor`, ``Process.terminate``), and a forked worker
+    would otherwise inherit the command line's handler (:func:`policies.cli.main.main`) and
+    raise in its loop.
     """
     import signal
 

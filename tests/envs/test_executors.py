@@ -23,6 +23,21 @@ def square(x):
     return x * x
 
 
+def dies_on_three(x):
+    import os
+    import signal
+
+    if x == 3:
+        os.kill(os.getpid(), signal.SIGKILL)  # as the out-of-memory killer does
+    return x
+
+
+def fails_on_two(x):
+    if x == 2:
+        raise ValueError(f"episode {x} is broken")
+    return x
+
+
 def test_serial_and_process_executors_give_every_result():
     items = list(range(6))
     assert list(SerialExecutor().imap_unordered(square, items)) == [x * x for x in items]
@@ -30,6 +45,19 @@ def test_serial_and_process_executors_give_every_result():
         assert sorted(ex.imap_unordered(square, items)) == [x * x for x in items]
     assert isinstance(make_executor(1), SerialExecutor)
     assert isinstance(make_executor(3), ProcessExecutor) and make_executor(3).workers == 3
+
+
+def test_a_worker_that_dies_or_raises_fails_the_job_at_once():
+    # multiprocessing.Pool waited for ever for a task whose worker was killed.
+    import time
+
+    t0 = time.perf_counter()
+    with pytest.raises(RuntimeError, match=r"worker process ended \(exit code -9\)"):
+        list(ProcessExecutor(2).imap_unordered(dies_on_three, range(8)))
+    with pytest.raises(ValueError, match="episode 2 is broken") as info:
+        list(ProcessExecutor(2).imap_unordered(fails_on_two, range(8)))
+    assert "in a worker process" in "".join(getattr(info.value, "__notes__", []))
+    assert time.perf_counter() - t0 < 60
 
 
 def test_a_missing_extra_is_named(monkeypatch, tmp_path, capsys):
@@ -66,7 +94,7 @@ def test_ray_flag_without_address_means_a_local_cluster(argv):
 def test_pool_workers_leave_ctrl_c_to_the_main_process_and_end_on_sigterm():
     # The terminal sends SIGINT to every process of the group: the pool's workers ignore it,
     # so only the main process reports the interrupt (no traceback from each worker). SIGTERM
-    # keeps its default: Pool.terminate() stops the workers with it.
+    # keeps its default: the executor stops its workers with it.
     import signal
 
     from envs.executors import ProcessExecutor
