@@ -191,7 +191,7 @@ class ProcessExecutor(SerialExecutor):
             for proc, conn in workers:  # one task each to start
                 item = next(todo, _DONE)
                 if item is not _DONE:
-                    conn.send(item)
+                    _send(conn, proc, item)
                     busy[conn] = proc
             while busy:
                 ready = wait([*busy, *(p.sentinel for p in busy.values())])
@@ -205,7 +205,7 @@ class ProcessExecutor(SerialExecutor):
                         raise value
                     item = next(todo, _DONE)
                     if item is not _DONE:
-                        conn.send(item)
+                        _send(conn, proc, item)
                         busy[conn] = proc
                     yield value
         finally:
@@ -217,6 +217,14 @@ class ProcessExecutor(SerialExecutor):
 
 
 _DONE = object()
+
+
+def _send(conn: Any, proc: Any, item: Any) -> None:
+    """Give a worker its next task; one that has died since its last answer fails the job."""
+    try:
+        conn.send(item)
+    except OSError:  # BrokenPipeError, ConnectionResetError
+        _worker_died(proc)
 
 
 def _pool_worker(fn: Callable[[Any], Any], conn: Any) -> None:
