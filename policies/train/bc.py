@@ -218,6 +218,20 @@ def collate(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def progress_bar(items: Any, show: bool, **kwargs: Any) -> Any:
+    """``items`` in a tqdm bar when ``show``, else ``items`` itself.
+
+    Not a disabled tqdm: every tqdm, disabled or not, makes a multiprocessing lock (a named
+    semaphore), which a spawned rank's ``os._exit`` leaves behind, and the resource tracker then
+    warns of a leaked semaphore when the run ends.
+    """
+    if not show:
+        return items
+    from tqdm.auto import tqdm
+
+    return tqdm(items, **kwargs)
+
+
 def _to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
     return {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}
 
@@ -254,8 +268,6 @@ def evaluate(model: TFVT, dataset: Dataset, batch_size: int = 128, trigger_weigh
         trigger and action over samples, target over the positives' person slots),
         ``trigger_ap`` (nan without positives), ``trigger_acc`` (at σ(ŷ) >= 0.5), ``n``.
     """
-    from tqdm.auto import tqdm
-
     device = torch.device(device)
     group = group or Group()
     if group.world > 1:
@@ -271,7 +283,7 @@ def evaluate(model: TFVT, dataset: Dataset, batch_size: int = 128, trigger_weigh
     model.eval()
     try:
         with torch.no_grad():
-            for batch in tqdm(loader, desc="val", leave=False, disable=not progress):
+            for batch in progress_bar(loader, progress, desc="val", leave=False):
                 batch = _to(batch, device)
                 out = model(batch, trim=trim)
                 _, parts = tfvt_loss(out, batch, trigger_weight=trigger_weight,
@@ -445,8 +457,6 @@ def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset
          out: str, cfg: BCConfig, resume: bool, library: ActionLibrary | None,
          on_epoch: Callable[[dict[str, Any]], bool | None] | None = None) -> dict[str, Any]:
     """The training loop of :func:`train_bc` on one process of ``group``."""
-    from tqdm.auto import tqdm
-
     paths = {k: os.path.join(out, f) for k, f in (("best_path", "best.pt"),
                                                   ("last_path", "last.pt"),
                                                   ("history_path", "history.json"),
@@ -496,8 +506,7 @@ def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset
         model.train()
         # loss, trigger, action, target, correct, decisions (samples less lead-ins), samples
         sums = torch.zeros(7, dtype=torch.float64)
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False,
-                   disable=not show)
+        bar = progress_bar(loader, show, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False)
         steps = len(loader)  # the same on every process: each takes a share of every batch
         for step, batch in enumerate(bar):
             lr = scheduled_lr(cfg.lr, cfg.lr_schedule, (epoch + step / steps) / cfg.epochs)
@@ -529,7 +538,8 @@ def _fit(group: Group, model: TFVT, train_dataset: Dataset, val_dataset: Dataset
                                   float(parts["action"]) * whole,
                                   float(parts["target"]) * whole, correct, b, rows],
                                  dtype=torch.float64)
-            bar.set_postfix(loss=f"{float(parts['total']):.3f}")
+            if show:
+                bar.set_postfix(loss=f"{float(parts['total']):.3f}")
         group.all_sum(sums)
         train_time = time.perf_counter() - t0
         n, rows_seen = int(sums[5]), int(sums[6])

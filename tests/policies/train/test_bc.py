@@ -2,7 +2,10 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -200,6 +203,22 @@ def test_two_processes_train_as_one(tmp_path):
         assert torch.allclose(getattr(a, name), getattr(b, name), atol=1e-3), name
     # Only the calling process writes the run's files.
     assert json.loads((tmp_path / "2" / "history.json").read_text())[-1]["epoch"] == 1
+
+
+def test_a_two_process_run_leaves_no_semaphore_behind(tmp_path):
+    # A spawned rank ends with os._exit, so whatever multiprocessing lock it made is never
+    # cleaned up, and the resource tracker warns at the end of the run (a disabled tqdm bar
+    # made one). The warning comes when the whole program ends: run one in a subprocess.
+    script = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+              "from test_bc import Toy, fast_cfg, make_model\n"
+              "from policies.train.bc import train_bc\n"
+              f"res = train_bc(make_model(seed=3), Toy(40), Toy(12, seed=1), {str(tmp_path)!r},"
+              " fast_cfg(epochs=1, processes=2))\n"
+              "assert res['processes'] == 2\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "leaked" not in proc.stderr, proc.stderr
 
 
 def test_training_on_packed_features_equals_dense(tmp_path):
