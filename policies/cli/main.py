@@ -712,7 +712,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "evaluate", cmd_evaluate,
                  "offline metrics (Table I) of a run on test data")
     p.add_argument("--run", required=True,
-                   help="a finished train-bc run directory, or `pretrained` (the shipped model)")
+                   help="a finished train-bc run directory, `pretrained` (the shipped model) or "
+                        "an exported TFVT file (.pt)")
     p.add_argument("--data", default=None,
                    help="the test dataset directory (default: none; then --validation)")
     p.add_argument("--validation", action="store_true",
@@ -722,7 +723,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "probe", cmd_probe,
                  "does the action head use what its features hold? (linear probes)")
     p.add_argument("--run", required=True,
-                   help="a finished train-bc run directory, or `pretrained` (the shipped model)")
+                   help="a finished train-bc run directory, `pretrained` (the shipped model) or "
+                        "an exported TFVT file (.pt)")
     p.add_argument("--data", required=True,
                    help="a dataset directory (the expert's greetings in it are probed)")
     p.add_argument("--test-fraction", type=float, default=0.25,
@@ -800,7 +802,7 @@ def build_parser() -> argparse.ArgumentParser:
                  "simulated user study of policies")
     p.add_argument("--policy", nargs="+", required=True,
                    help="expert, reactive, random, silent (never acts), pretrained (the "
-                        "shipped TFVT), or run directories")
+                        "shipped TFVT), exported TFVT files (.pt), or run directories")
     _scenario_arg(p)
     p.add_argument("--episodes", type=int, default=20, help="episodes per policy")
     p.add_argument("--seed", type=int, default=50_000, help="first episode seed (held out)")
@@ -876,8 +878,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "visualize", cmd_visualize, "record a policy in the lobby to rerun (.rrd)")
     _scenario_arg(p)
     p.add_argument("--policy", default="expert",
-                   help="expert, reactive, random, silent, pretrained (the shipped TFVT) or a "
-                        "run dir")
+                   help="expert, reactive, random, silent, pretrained (the shipped TFVT), an "
+                        "exported TFVT file (.pt) or a run dir")
     p.add_argument("--seconds", type=float, default=60.0, help="simulated time [s]")
     p.add_argument("--seed", type=int, default=0, help="episode seed")
     p.add_argument("--out", default="lobby.rrd",

@@ -224,5 +224,15 @@ def pretrained_run(path: str | os.PathLike[str] | None = None) -> Path:
 
 
 def resolve_run(run: str | os.PathLike[str]) -> Path:
-    """``run`` as a run directory: the name ``pretrained`` is the shipped model's."""
-    return pretrained_run() if str(run) == PRETRAINED else Path(run)
+    """``run`` as a run directory.
+
+    The name ``pretrained`` is the shipped model's, and a ``.pt`` file is an exported
+    pretrained model (:func:`export_pretrained`, its ``.json`` record beside it), e.g. a
+    ``make-pretrained --train-only`` candidate or an earlier shipped model; anything else is a
+    run directory.
+    """
+    if str(run) == PRETRAINED:
+        return pretrained_run()
+    if str(run).endswith(".pt"):
+        return pretrained_run(run)
+    return Path(run)

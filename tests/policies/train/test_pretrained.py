@@ -87,6 +87,13 @@ def test_resolve_run_names_the_shipped_model_only_by_its_name(tmp_path):
         assert (resolve_run(PRETRAINED) / "best.pt").is_file()
 
 
+def test_resolve_run_takes_an_exported_file_and_names_a_bare_checkpoint(exported, tiny_bc_run):
+    assert resolve_run(str(exported)) == pretrained_run(exported)
+    # A training checkpoint is no export: its missing record is named.
+    with pytest.raises(RunError, match="best.json: the pretrained model's record is missing"):
+        resolve_run(tiny_bc_run / "best.pt")
+
+
 shipped = pytest.mark.skipif(not (WEIGHTS_DIR / f"{WEIGHTS_NAME}.pt").is_file(),
                              reason="no pretrained model in this checkout")
 
