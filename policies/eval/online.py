@@ -352,6 +352,24 @@ def bar_chart(results: dict[str, dict[str, tuple]], path: str | os.PathLike[str]
     plt.close(fig)
 
 
+def policy_labels(policies: list[str]) -> dict[str, str]:
+    """Each policy's name in the study's tables (keys: the policies as given).
+
+    A run directory's own name, an exported model's run name (its file name and content digest,
+    :func:`policies.train.pretrained.pretrained_run`), a built-in policy's name; the policy as
+    given wherever two of those would be the same (two runs both called ``run``).
+    """
+
+    def short(name: str) -> str:
+        if name in BUILTIN:
+            return name
+        return resolve_run(name).name if name.endswith(".pt") else Path(name).name
+
+    labels = {name: short(name) for name in policies}
+    taken = list(labels.values())
+    return {name: label if taken.count(label) == 1 else name for name, label in labels.items()}
+
+
 def evaluate_online(policies: list[str], scenario: str, episodes: int, seed: int,
                     out_dir: str | os.PathLike[str] | None = None,
                     overrides: dict | None = None, threshold: float | None = None,
@@ -374,9 +392,9 @@ def evaluate_online(policies: list[str], scenario: str, episodes: int, seed: int
         raw = run_many(policies, scenario, episodes, seed, overrides, threshold, progress,
                        executor, category_confidence)
     results, named = {}, {}
+    labels = policy_labels(policies)
     for name, eps in raw.items():
-        short = Path(name).name if name not in BUILTIN else name
-        results[short], named[short] = summarise(eps), eps
+        results[labels[name]], named[labels[name]] = summarise(eps), eps
     table = (markdown_table(results) + "\n\nEpisode reward by term (mean per episode):\n\n"
              + reward_terms_table(named)
              + ("\n\nPaired on the same episodes, against the first policy:\n\n"

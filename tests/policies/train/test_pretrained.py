@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -145,3 +146,22 @@ def test_finetune_starts_from_the_shipped_model(tmp_path):
     assert m["steps"] == 32
     assert m["trigger_threshold"] == pretrained_record()["thresholds"]["a_lobby"]
     assert (tmp_path / "ft" / "tfvt_finetuned.pt").is_file()
+
+
+def test_a_study_names_an_export_by_its_run_and_keeps_two_of_one_name_apart(exported,
+                                                                            tmp_path):
+    from policies.eval.online import evaluate_online, policy_labels
+
+    assert policy_labels([str(exported), str(tmp_path / "run"), "reactive"]) == {
+        str(exported): pretrained_run(exported).name, str(tmp_path / "run"): "run",
+        "reactive": "reactive"}
+    copies = []
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+        for suffix in (".pt", ".json"):
+            shutil.copyfile(exported.with_suffix(suffix), tmp_path / folder / f"m{suffix}")
+        copies.append(str(tmp_path / folder / "m.pt"))
+    results, _ = evaluate_online(copies, "a_lobby", 1, 95_000, overrides={
+        "sensor.feature_dim": 16, "episode.seconds": 5.0}, progress=False)
+    # Both would be called by the same run name: each keeps its own row, under its path.
+    assert list(results) == copies
