@@ -568,7 +568,11 @@ def cmd_make_pretrained(args: argparse.Namespace) -> int:
     make_pretrained(args.out, episodes=args.episodes, test_episodes=args.test_episodes,
                     online_episodes=args.online_episodes, epochs=args.epochs, seed=args.seed,
                     install=args.install, progress=not args.no_progress,
-                    command=_command_line(args), lead_in=args.lead_in)
+                    command=_command_line(args), lead_in=args.lead_in, lr=args.lr,
+                    lr_schedule=args.lr_schedule, train_only=args.train_only)
+    if args.train_only:
+        print(f"trained and exported: {Path(args.out) / 'export'} (no test seed touched)")
+        return 0
     print(f"written: {Path(args.out) / 'pretrained.md'}"
           + (" (installed into policies/weights/ and docs/pretrained.md)" if args.install
              else ""))
@@ -862,15 +866,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = _command(sub, "make-pretrained", cmd_make_pretrained,
                  "re-make the shipped pretrained TFVT from nothing (about an hour)")
     p.add_argument("--out", default="pretrained_out", help="output directory (a rerun resumes)")
-    p.add_argument("--episodes", type=int, default=640, help="training episodes per lobby")
+    p.add_argument("--episodes", type=int, default=2560,
+                   help="training episodes per lobby (a fifth of them validate)")
     p.add_argument("--test-episodes", type=int, default=60, help="test episodes per lobby")
     p.add_argument("--online-episodes", type=int, default=100,
                    help="user-study episodes per lobby and policy")
-    p.add_argument("--epochs", type=int, default=20, help="BC epochs")
+    p.add_argument("--epochs", type=int, default=12, help="BC epochs")
     p.add_argument("--seed", type=int, default=0, help="seed of the training run")
     p.add_argument("--lead-in", type=_non_negative_float, default=0.0, metavar="SECONDS",
                    help="train how to greet on the steps this long before each expert greeting "
                         "(train-bc --lead-in; 0: none, the shipped model's recipe)")
+    p.add_argument("--lr", type=_positive_float, default=6e-4,
+                   help="Adam learning rate (the peak one under --lr-schedule cosine)")
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="cosine",
+                   help="constant, or cosine: from --lr down to 0 over the run")
+    p.add_argument("--train-only", action="store_true",
+                   help="stop after the export, touching no test episode or user-study seed "
+                        "(compare a recipe on validation seeds first; a rerun resumes)")
     p.add_argument("--install", action="store_true",
                    help="copy the files into policies/weights/ and the report to docs/")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

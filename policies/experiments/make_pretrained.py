@@ -1,8 +1,9 @@
 """``lobby-sim make-pretrained`` (``make pretrained``): re-make the shipped TFVT from nothing.
 
 Seeded end to end: A- and B-lobby expert datasets with the robot's self-memory (env v1), one
-TFVT behaviour-cloned on both (cpu preset, D 512, :func:`policies.train.runs.train_run`'s
-defaults otherwise), exported as float16 files with thresholds chosen on its validation
+TFVT behaviour-cloned on both (cpu preset, D 512, :data:`EPOCHS` epochs at a learning rate
+falling from :data:`LR` to 0 by a cosine, :func:`policies.train.runs.train_run`'s defaults
+otherwise), exported as float16 files with thresholds chosen on its validation
 episodes (:func:`policies.train.pretrained.export_pretrained`), then scored offline on held-out
 test episodes of each lobby and in the simulated user study beside the reactive (wake-word)
 policy and the expert. ``--install`` copies the files into the package (``policies/weights/``)
@@ -51,15 +52,27 @@ SEEDS = {"a_lobby": {"train": 200_000, "test": 250_000, "online": 270_000},
 """First episode seed of each split: disjoint from Table I's, the learning curve's and the
 demo's (0-170 000 and 90 000), so the demo's user study is held out from this model too."""
 
-EPISODES = 640
-"""Training episodes per lobby: with 20 epochs, about an hour on 2 cores in all (the learning
-curve had not levelled off at 320, docs/learning_curve.md)."""
+EPISODES = 2560
+"""Training episodes per lobby (a fifth of them validate): with :data:`EPOCHS` epochs, about an
+hour on 2 idle cores in all. Chosen on validation seeds over 640 and 960
+(docs/pretrained_notes.md, "How the recipe was chosen"); the learning curve had not levelled off
+at 320 (docs/learning_curve.md)."""
+
+EPOCHS = 12
+"""Behaviour-cloning epochs of the shipped recipe (about 2.3 min each at :data:`EPISODES`)."""
 
 LEAD_IN = 0.0
 """Seconds before each expert greeting whose steps also train how to greet
 (:func:`policies.train.runs.train_run`'s ``lead_in``). None in the shipped recipe: a model
-re-made with 1.0 s scored better offline but not online (docs/pretrained.md, "Tried: lead-in
-samples")."""
+re-made with 1.0 s scored better offline but not online (docs/pretrained_notes.md, "Tried:
+lead-in samples")."""
+
+LR = 6e-4
+"""Adam's peak learning rate of the shipped recipe (Table I ``small``'s, chosen there on
+validation)."""
+
+LR_SCHEDULE = "cosine"
+""":attr:`policies.train.bc.BCConfig.lr_schedule` of the shipped recipe."""
 
 
 def _offline_row(res: dict[str, Any]) -> dict[str, Any]:
@@ -73,16 +86,25 @@ def _offline_row(res: dict[str, Any]) -> dict[str, Any]:
 
 
 def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
-                    test_episodes: int = 60, online_episodes: int = 100, epochs: int = 20,
+                    test_episodes: int = 60, online_episodes: int = 100, epochs: int = EPOCHS,
                     seed: int = 0, install: bool = False, progress: bool = True,
-                    command: str = "", lead_in: float = LEAD_IN) -> dict[str, Any]:
-    """Make the pretrained TFVT in ``out`` (see the module docstring); returns its record."""
+                    command: str = "", lead_in: float = LEAD_IN, lr: float = LR,
+                    lr_schedule: str = LR_SCHEDULE, train_only: bool = False
+                    ) -> dict[str, Any]:
+    """Make the pretrained TFVT in ``out`` (see the module docstring); returns its record.
+
+    ``lr`` and ``lr_schedule`` are the behaviour-cloning run's Adam (peak) learning rate and
+    :attr:`policies.train.bc.BCConfig.lr_schedule`. ``train_only``: stop after the export,
+    before any test episode or user-study seed is touched, so that a candidate recipe can be
+    compared with the shipped one on validation seeds first; a later call without it resumes
+    from there.
+    """
     out = Path(out)
     # A rerun reuses finished datasets and the run: refuse ones made with other settings.
     for lob in LOBBIES:
         for split, n in (("train", episodes), ("test", test_episodes)):
             check_dataset(out, out / "data" / f"{lob}_{split}", n, SEEDS[lob][split])
-    check_run(out, out / "run", epochs, seed, lead_in=lead_in)
+    check_run(out, out / "run", epochs, seed, lr_schedule=lr_schedule, lr=lr, lead_in=lead_in)
     for lob in LOBBIES:
         check_study(out, out / f"online_{lob}", online_episodes, SEEDS[lob]["online"])
     out.mkdir(parents=True, exist_ok=True)
@@ -103,13 +125,16 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
     t = time.perf_counter()
     if not (run / "manifest.json").is_file():
         train_run([data[lob]["train"] for lob in LOBBIES], run, epochs=epochs, seed=seed,
-                  progress=progress, resume=run.exists(), command=command, lead_in=lead_in)
+                  progress=progress, resume=run.exists(), command=command, lead_in=lead_in,
+                  lr=lr, lr_schedule=lr_schedule)
     stamps["train"] = time.perf_counter() - t
     export = out / "export"
     pt = export / f"{WEIGHTS_NAME}.pt"
     if not pt.is_file() or pt.stat().st_mtime < (run / "best.pt").stat().st_mtime:
         export_pretrained(run, export)
     shipped = pretrained_run(pt)  # the exported (float16) model as a run: what users get
+    if train_only:
+        return pretrained_record(pt)
     t = time.perf_counter()
     offline = {lob: _offline_row(evaluate_run(shipped, data[lob]["test"], write=False,
                                               progress=progress)) for lob in LOBBIES}
@@ -153,13 +178,28 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
             shutil.copyfile(out / "pretrained.md", docs / "pretrained.md")
     save_json(out / "manifest.json", provenance(
         "make-pretrained", command, episodes=episodes, test_episodes=test_episodes,
-        online_episodes=online_episodes, epochs=epochs, seed=seed, lead_in=lead_in, seeds=SEEDS,
+        online_episodes=online_episodes, epochs=epochs, seed=seed, lead_in=lead_in, lr=lr,
+        lr_schedule=lr_schedule, seeds=SEEDS,
         installed=install, wall_seconds=time.perf_counter() - t0, stage_seconds=stamps))
     return pretrained_record(pt)
 
 
 def _f(x: Any) -> str:
     return "-" if x is None else f"{x:.3f}"
+
+
+def _resumed_text(trained_by: str | None, command: str) -> str:
+    """Names the earlier call that made the data and the run when ``command`` resumed it."""
+    if not trained_by or not command or trained_by == command:
+        return ""
+    return f", resuming the data and the training run of `{trained_by}`"
+
+
+def _lr_text(bc_config: dict[str, Any]) -> str:
+    """The learning rate of a BC run's config, e.g. "at 3e-04" or "from 6e-04 to 0 by a cosine"."""
+    if bc_config.get("lr_schedule", "constant") == "cosine":
+        return f"from {bc_config['lr']:.0e} to 0 by a cosine"
+    return f"at {bc_config['lr']:.0e}"
 
 
 def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
@@ -172,7 +212,8 @@ def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
         "# The pretrained TFVT (`policies/weights/tfvt_cpu_v1.pt`)", "",
         f"Made by `{command or 'lobby-sim make-pretrained'}` ({tr['created']}, lobby-sim "
         f"{tr['lobby_sim_version']}, torch {tr['torch_version']}) on this machine's 2 CPU "
-        f"cores, shared with other work: generating the data {res['generate_seconds'] / 60:.0f}"
+        "cores" + _resumed_text(tr.get("command"), command)
+        + f": generating the data {res['generate_seconds'] / 60:.0f}"
         f" min, training {tr['wall_seconds'] / 60:.0f} min, then the scoring below (a few "
         "minutes). `make pretrained` re-makes it from nothing with the same seeds.", "",
         f"- **Model**: TFVT, cpu preset (d {record['model_config']['d_model']}, "
@@ -184,8 +225,9 @@ def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
         + ", ".join(f"{lob} {n_train.get(lob)} / {n_val.get(lob)}" for lob in LOBBIES)
         + " (first seeds: " + ", ".join(f"{lob} {SEEDS[lob]['train']}" for lob in LOBBIES)
         + ").",
-        f"- **Training**: behaviour cloning (eq. 8), {tr['bc_config']['epochs']} epochs, "
-        f"{tr['negatives_per_positive']:g} negatives per positive, "
+        f"- **Training**: behaviour cloning (eq. 8), {tr['bc_config']['epochs']} epochs, Adam "
+        + _lr_text(tr["bc_config"]) + f", {tr['negatives_per_positive']:g} negatives per "
+        "positive, "
         + (f"the steps up to {tr['lead_in_s']:g} s before each expert greeting as lead-in "
            "samples (how to greet only; `train-bc --lead-in`), " if tr.get("lead_in_s") else "")
         + f"{tr['processes']} processes; {tr['train_samples_per_epoch']} samples per epoch, "
@@ -218,4 +260,6 @@ def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
     for lob in LOBBIES:
         s = res["seeds"][lob]["online"]
         lines += [f"### {lob} (seeds {s[0]}-{s[1]})", "", tables[lob], ""]
+    lines += ["How this recipe was chosen (on validation seeds), where the model fails, and the "
+              "recipes and options tried: [pretrained_notes.md](pretrained_notes.md).", ""]
     return "\n".join(lines)

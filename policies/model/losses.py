@@ -23,7 +23,7 @@
   (:mod:`policies.model.inference`), and a visitor's intention shows for a while before the
   expert greets, so the category gets several labelled views per greeting instead of one
   (tried for the shipped model at 1 s: better offline, worse online, so it is off by default;
-  docs/pretrained.md);
+  docs/pretrained_notes.md);
 * the target BCE is masked by y (only positives say whom to greet) and taken over the valid
   *person* slots of the latest frame, averaged over those (sample, slot) pairs. (The public code
   averages its object loss over all tokens incl. padding and does not mask it by y; eq. 8 and the

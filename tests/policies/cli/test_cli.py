@@ -102,11 +102,13 @@ def test_generate_self_memory_writes_a_v1_dataset_that_trains(tmp_path):
                  "--batch-size", "8"]) == 0
 
 
-def test_make_pretrained_lead_in_defaults_to_the_recipe_and_refuses_nan(capsys):
+def test_make_pretrained_defaults_to_the_recipe_and_refuses_nan(capsys):
     from policies.cli.main import build_parser
-    from policies.experiments.make_pretrained import LEAD_IN
+    from policies.experiments import make_pretrained as recipe
 
-    assert build_parser().parse_args(["make-pretrained"]).lead_in == LEAD_IN
+    args = build_parser().parse_args(["make-pretrained"])
+    assert (args.episodes, args.epochs, args.lead_in, args.lr, args.lr_schedule) == (
+        recipe.EPISODES, recipe.EPOCHS, recipe.LEAD_IN, recipe.LR, recipe.LR_SCHEDULE)
     with pytest.raises(SystemExit):
         build_parser().parse_args(["make-pretrained", "--lead-in", "nan"])
     assert "argument --lead-in: expected a finite number >= 0" in capsys.readouterr().err

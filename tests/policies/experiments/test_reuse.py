@@ -71,3 +71,22 @@ def test_a_user_study_of_other_episodes_or_seeds_is_refused(tmp_path):
         check_study(tmp_path, study, 100, 270_000)
     with pytest.raises(ValueError, match="has first seed 270000, this command asks for 0"):
         check_study(tmp_path, study, 2, 0)
+
+
+def test_make_pretrained_train_only_stops_before_any_test_seed_and_keeps_the_recipe(
+        tmp_path, monkeypatch):
+    monkeypatch.setenv("LOBBY_SIM_CACHE", str(tmp_path / "cache"))
+    record = make_pretrained(tmp_path / "out", episodes=3, test_episodes=1, epochs=1,
+                             progress=False, lr=6e-4, lr_schedule="cosine", train_only=True)
+    out = tmp_path / "out"
+    assert (out / "export" / "tfvt_cpu_v1.pt").is_file()
+    assert record["training"]["bc_config"]["lr"] == 6e-4
+    assert record["training"]["bc_config"]["lr_schedule"] == "cosine"
+    # No user study and no offline score ran: the report and the final manifest are not made.
+    assert not list(out.glob("online_*"))
+    assert not (out / "pretrained.md").exists() and not (out / "manifest.json").exists()
+    # A rerun at another recipe is refused before any work (its run was trained at 6e-4).
+    with pytest.raises(ValueError, match="its run 'run' has lr 0.0006, this command asks for "
+                                         "0.0003"):
+        make_pretrained(out, episodes=3, test_episodes=1, epochs=1, progress=False, lr=3e-4,
+                        lr_schedule="cosine")
