@@ -571,7 +571,7 @@ def cmd_make_pretrained(args: argparse.Namespace) -> int:
                     command=_command_line(args), lead_in=args.lead_in, lr=args.lr,
                     lr_schedule=args.lr_schedule, train_only=args.train_only)
     if args.train_only:
-        print(f"trained and exported: {Path(args.out) / 'export'} (no test seed touched)")
+        print(f"trained and exported: {Path(args.out) / 'export'} (nothing scored on a test seed)")
         return 0
     print(f"written: {Path(args.out) / 'pretrained.md'}"
           + (" (installed into policies/weights/ and docs/pretrained.md)" if args.install
@@ -881,8 +881,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="cosine",
                    help="constant, or cosine: from --lr down to 0 over the run")
     p.add_argument("--train-only", action="store_true",
-                   help="stop after the export, touching no test episode or user-study seed "
-                        "(compare a recipe on validation seeds first; a rerun resumes)")
+                   help="stop after the export, scoring nothing on test episodes or user-study "
+                        "seeds (compare a recipe on validation seeds first; a rerun resumes)")
     p.add_argument("--install", action="store_true",
                    help="copy the files into policies/weights/ and the report to docs/")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

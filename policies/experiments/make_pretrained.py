@@ -95,9 +95,9 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
 
     ``lr`` and ``lr_schedule`` are the behaviour-cloning run's Adam (peak) learning rate and
     :attr:`policies.train.bc.BCConfig.lr_schedule`. ``train_only``: stop after the export,
-    before any test episode or user-study seed is touched, so that a candidate recipe can be
-    compared with the shipped one on validation seeds first; a later call without it resumes
-    from there.
+    before anything is scored on a test episode or user-study seed (the test episodes are
+    generated, unread), so that a candidate recipe can be compared with the shipped one on
+    validation seeds first; a later call without it resumes from there.
     """
     out = Path(out)
     # A rerun reuses finished datasets and the run: refuse ones made with other settings.
