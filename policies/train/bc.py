@@ -427,10 +427,15 @@ def _rank_batches(n: int, batch_size: int, gen: torch.Generator, group: Group,
     every ``world``-th sample. Real windows are heavy-tailed (median 15 valid tokens, up to
     ~110): strided halves of a 64-sample batch differ by ~16% of a half in tokens on average,
     LPT halves by ~0.1% (``benchmarks/compare_bc_speed.py --parts``). Either way the batches,
-    and so the summed gradients, are the same.
+    and so the summed gradients, are the same. A last batch of fewer samples than processes
+    joins the one before, so that every process has a share of every step.
     """
     perm = torch.randperm(n, generator=gen).tolist()
     batches = [perm[i:i + batch_size] for i in range(0, n, batch_size)]
+    if len(batches) > 1 and len(batches[-1]) < group.world:
+        # A last batch smaller than the processes would leave one without a sample (and the
+        # steps' gradient sum waiting on it): it joins the batch before.
+        batches[-2].extend(batches.pop())
     if costs is None or group.world == 1:
         return [b[group.rank::group.world] for b in batches]
     shares = []

@@ -249,6 +249,29 @@ def test_data_parallel_shares_partition_each_batch_and_balance_its_tokens():
     assert np.mean(balanced) < 0.02 < np.mean(strided)
 
 
+def test_a_last_batch_smaller_than_the_processes_joins_the_one_before():
+    from policies.train.bc import _rank_batches
+    from policies.train.data_parallel import Group
+
+    costs = np.arange(129, dtype=float) + 1
+    for per_rank in (None, costs):
+        # 129 = 2 x 64 + 1: the last sample alone would leave one process an empty batch
+        # (a data-parallel run of that size once failed with "empty batch").
+        shares = [_rank_batches(129, 64, torch.Generator().manual_seed(5), Group(r, 2),
+                                per_rank) for r in (0, 1)]
+        assert [len(a) + len(b) for a, b in zip(*shares)] == [64, 65]
+        assert all(a and b for a, b in zip(*shares))
+        assert sorted(sum(shares[0] + shares[1], [])) == list(range(129))
+    # One process keeps the plain batches.
+    one = _rank_batches(129, 64, torch.Generator().manual_seed(5), Group(), None)
+    assert [len(b) for b in one] == [64, 64, 1]
+
+
+def test_two_processes_train_a_set_whose_last_batch_has_one_sample(tmp_path):
+    res = train_bc(make_model(), Toy(17), None, tmp_path, fast_cfg(processes=2))
+    assert all(np.isfinite(h["train_loss"]) for h in res["history"])
+
+
 class FailsInWorker(Toy):
     """A dataset that breaks in every process but the one that made it."""
 
