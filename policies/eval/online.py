@@ -121,12 +121,25 @@ _TASK_CACHE: dict[str, tuple] = {}
 worker runs many episodes of one policy, and a model is loaded once per worker."""
 
 
+def checkpoint_stamp(policy_name: str) -> list[tuple[str, int]]:
+    """(file, modification time [ns]) of each checkpoint a policy loads.
+
+    A run folder's ``*.pt``, or an exported model's ``.pt`` file itself; none for a built-in
+    policy or for ``pretrained`` (unpacked by content digest). An episode task whose cached
+    policy has another stamp (a checkpoint rewritten since) loads it again.
+    """
+    if policy_name in BUILTIN:
+        return []
+    path = Path(policy_name)
+    files = [path] if path.is_file() else sorted(path.glob("*.pt"))
+    return [(str(f), f.stat().st_mtime_ns) for f in files]
+
+
 def _episode_task(args: tuple) -> tuple[str, dict[str, Any]]:
     """One episode as an executor task: ``(policy name, its counts)``."""
     policy_name, scenario, overrides, threshold, confidence, seed = args
-    stamp = [] if policy_name in BUILTIN else [  # a checkpoint rewritten since: load it again
-        (p.name, p.stat().st_mtime_ns) for p in sorted(Path(policy_name).glob("*.pt"))]
-    key = json.dumps([policy_name, str(scenario), overrides, threshold, confidence, stamp],
+    key = json.dumps([policy_name, str(scenario), overrides, threshold, confidence,
+                      checkpoint_stamp(policy_name)],
                      sort_keys=True, default=str)
     if key not in _TASK_CACHE:
         _TASK_CACHE.clear()

@@ -170,3 +170,21 @@ def test_evaluate_online_over_two_processes_equals_one(tiny_bc_run, tmp_path):
     assert one == two and [e["seed"] for e in two["episodes"]["random"]] == [900, 901, 902]
     # The policies acted differently, so the equality is not two copies of one episode.
     assert two["episodes"]["random"] != two["episodes"][str(tiny_bc_run)]
+
+
+def test_checkpoint_stamp_changes_when_a_run_or_an_exported_file_is_rewritten(tmp_path):
+    import os
+
+    from policies.eval.online import checkpoint_stamp
+
+    assert checkpoint_stamp("reactive") == []
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "best.pt").write_bytes(b"1")
+    exported = tmp_path / "m.pt"
+    exported.write_bytes(b"1")
+    for policy, f in ((str(run), run / "best.pt"), (str(exported), exported)):
+        before = checkpoint_stamp(policy)
+        assert [name for name, _ in before] == [str(f)]
+        os.utime(f, ns=(before[0][1] + 10**9, before[0][1] + 10**9))  # rewritten a second later
+        assert checkpoint_stamp(policy) != before
