@@ -207,7 +207,12 @@ def event_scores(step_times: Any, pred: Any, expert_trigger_times: Any, toleranc
 
     Returns:
         dict with ``precision``, ``recall``, ``f1`` and the counts ``tp``, ``n_pred``,
-        ``n_expert`` (combine episodes with :func:`combine_event_scores`).
+        ``n_expert`` (combine episodes with :func:`combine_event_scores`), and why events
+        were lost: ``blocked``, expert triggers missed although the policy fired within their
+        window (the refractory dropped that firing, the robot busy with an earlier action, or
+        it matched another expert trigger); ``early``, unmatched
+        predictions with an expert trigger more than ``tolerance`` and at most
+        :data:`EARLY_WITHIN` seconds after them (greetings too early).
     """
     t = np.asarray(step_times, dtype=np.float64).reshape(-1)
     p = np.asarray(pred).reshape(-1).astype(bool)
@@ -216,6 +221,7 @@ def event_scores(step_times: Any, pred: Any, expert_trigger_times: Any, toleranc
     busy = np.broadcast_to(np.asarray(refractory, dtype=np.float64), t.shape)
     order = np.argsort(t[p], kind="stable")
     pt, pb = t[p][order], busy[p][order]
+    fired = pt
     if pt.size and np.any(pb > 0):
         kept, free_at = [], -np.inf
         for x, b in zip(pt, pb):
@@ -225,30 +231,44 @@ def event_scores(step_times: Any, pred: Any, expert_trigger_times: Any, toleranc
         pt = np.asarray(kept)
     et = np.sort(np.asarray(expert_trigger_times, dtype=np.float64).reshape(-1))
     tol = float(tolerance) + 1e-9  # step times are sums of 0.25 s: don't lose an exact 0.5 s
-    tp, j = 0, 0
+    tp, j, early = 0, 0, 0
+    matched = np.zeros(et.size, bool)
     for x in pt:
         while j < et.size and et[j] < x - tol:
             j += 1  # too early for this and every later prediction
         if j < et.size and et[j] <= x + tol:
             tp += 1
+            matched[j] = True
             j += 1
-    return _event_dict(tp, int(pt.size), int(et.size))
+        else:
+            ahead = et[et > x + tol] - x
+            early += bool(ahead.size and ahead[0] <= EARLY_WITHIN + 1e-9)
+    near_firing = np.array([np.any(np.abs(fired - x) <= tol) for x in et], bool)
+    blocked = int(np.sum(~matched & near_firing)) if et.size else 0
+    return _event_dict(tp, int(pt.size), int(et.size), blocked, early)
 
 
-def _event_dict(tp: int, n_pred: int, n_expert: int) -> dict[str, float]:
+EARLY_WITHIN = 3.0
+"""A false prediction up to this many seconds before an expert trigger counts as early [s]."""
+
+EVENT_COUNTS = ("tp", "n_pred", "n_expert", "blocked", "early")
+"""The counts :func:`event_scores` returns (what :func:`combine_event_scores` sums)."""
+
+
+def _event_dict(tp: int, n_pred: int, n_expert: int, blocked: int = 0, early: int = 0
+                ) -> dict[str, float]:
     p, r = _ratio(tp, n_pred), _ratio(tp, n_expert)
     return {"precision": p, "recall": r, "f1": _f1(p, r), "tp": tp, "n_pred": n_pred,
-            "n_expert": n_expert}
+            "n_expert": n_expert, "blocked": blocked, "early": early}
 
 
 def combine_event_scores(results: Iterable[Mapping[str, float]]) -> dict[str, float]:
     """Pool :func:`event_scores` of several episodes (sums the counts, then recomputes)."""
-    tp = n_pred = n_expert = 0
+    total = dict.fromkeys(EVENT_COUNTS, 0)
     for r in results:
-        tp += int(r["tp"])
-        n_pred += int(r["n_pred"])
-        n_expert += int(r["n_expert"])
-    return _event_dict(tp, n_pred, n_expert)
+        for k in EVENT_COUNTS:
+            total[k] += int(r.get(k, 0))  # results saved before "blocked" / "early" lack them
+    return _event_dict(**total)
 
 
 def category_agreement(pred_categories: Sequence[Any] | np.ndarray,

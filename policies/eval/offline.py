@@ -226,10 +226,22 @@ def format_report(res: dict[str, Any], run, data, on: str | None = None) -> str:
               f"{ev['precision']:.3f}, recall {ev['recall']:.3f}, F1 {ev['f1']:.3f} counting "
               f"every firing step; as the robot acts (busy for the picked action's duration "
               f"after it fires, so the steps inside start nothing): precision "
-              f"{eb['precision']:.3f}, recall {eb['recall']:.3f}, F1 {eb['f1']:.3f}.",
+              f"{eb['precision']:.3f}, recall {eb['recall']:.3f}, F1 {eb['f1']:.3f}."
+              + _event_losses(eb),
               f"Action-category agreement with the expert at its triggers: "
               f"{res['category_agreement']:.3f} (categories: {', '.join(CATEGORIES)})."]
     return "\n".join(lines) + "\n"
+
+
+def _event_losses(eb: dict[str, Any]) -> str:
+    """Why the busy event score loses greetings, in words ("" for results without the counts)."""
+    if "blocked" not in eb:
+        return ""
+    missed = int(eb["n_expert"]) - int(eb["tp"])
+    false = int(eb["n_pred"]) - int(eb["tp"])
+    return (f" Of its {missed} missed greetings, {eb['blocked']} fell while the robot was busy "
+            f"with an earlier action (it fired within the window); of its {false} false ones, "
+            f"{eb['early']} came 0.5-3 s before an expert greeting (early).")
 
 
 def pr_curve_png(scores: Sequence[float], labels: Sequence[float], path) -> None:

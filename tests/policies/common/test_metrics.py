@@ -126,3 +126,20 @@ def test_event_scores_with_each_steps_busy_time():
     assert r["precision"] == 0.5 and r["recall"] == 1.0
     # A scalar busy time is the same for every step.
     assert event_scores(t, fired, [1.0], 0.0, refractory=1.5)["n_pred"] == 2
+
+
+def test_event_scores_say_why_events_were_lost():
+    t = np.arange(0, 12.01, 0.25)
+    pred = np.zeros(t.size, bool)
+    # Expert greetings at 3.0, 4.5 and 10.0 s. The policy fires at 2.0 s (1 s early), again at
+    # 3.0 s and 4.5 s (each on time), and at 6.0 s (nobody near: false, not early).
+    for x in (2.0, 3.0, 4.5, 6.0):
+        pred[np.argmin(abs(t - x))] = True
+    raw = event_scores(t, pred, [3.0, 4.5, 10.0], tolerance=0.5)
+    assert (raw["tp"], raw["blocked"], raw["early"]) == (2, 0, 1)
+    # Busy 2 s after each start: the 2.0 s action blocks the 3.0 s one; the 4.5 s one is free
+    # and blocks the 6.0 s one.
+    busy = event_scores(t, pred, [3.0, 4.5, 10.0], tolerance=0.5, refractory=2.0)
+    assert (busy["n_pred"], busy["tp"], busy["blocked"], busy["early"]) == (2, 1, 1, 1)
+    both = combine_event_scores([raw, busy, {"tp": 1, "n_pred": 1, "n_expert": 1}])
+    assert (both["blocked"], both["early"], both["tp"]) == (1, 2, 4)  # old results: no counts
