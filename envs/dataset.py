@@ -93,6 +93,11 @@ DEFAULT_LOBBIES = 8
 NEGATIVE_MARGIN = 1.0
 """Negatives are steps at least this far from every expert trigger [s]."""
 
+NEAR_NEGATIVE_SPAN = (0.5, 3.0)
+"""Near negatives (:func:`sample_index`'s ``near``) lie more than the first and at most the
+second this many seconds before an expert trigger [s]: just outside the event-level metric's
++-0.5 s match window (:func:`policies.common.metrics.event_scores`), where a greeting is early."""
+
 
 class DatasetError(ValueError):
     """A dataset directory or shard is missing, truncated or corrupt (the message names it)."""
@@ -781,15 +786,19 @@ class SampleIndex:
 
     ``lead_ins`` (L, 3): (shard, step, trigger step) of the steps shortly before an expert
     trigger (:func:`sample_index`'s ``lead_in``), each paired with the trigger it leads to.
+    ``near`` (M, 2): idle steps shortly before a trigger, too early to greet
+    (:data:`NEAR_NEGATIVE_SPAN`; :func:`sample_index`'s ``near``).
     """
 
     positives: np.ndarray  # (P, 2) int64
     negatives: np.ndarray  # (Q, 2) int64
     lead_ins: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    near: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
 
 
 def sample_index(ds: EpisodeDataset, shards: Iterable[int] | None = None,
-                 margin: float = NEGATIVE_MARGIN, lead_in: float = 0.0) -> SampleIndex:
+                 margin: float = NEGATIVE_MARGIN, lead_in: float = 0.0, near: bool = False
+                 ) -> SampleIndex:
     """Positives at expert trigger steps; negatives far from every trigger; lead-in steps.
 
     Negatives are steps at least ``margin`` seconds away from every trigger and outside
@@ -797,8 +806,10 @@ def sample_index(ds: EpisodeDataset, shards: Iterable[int] | None = None,
     Lead-in steps are the steps at most ``lead_in`` seconds before a trigger (robot not busy,
     no trigger of their own), each paired with the next trigger: the expert greeted that
     visitor a moment later, in the way the trigger's label says (none when ``lead_in`` is 0).
+    With ``near``, the idle steps :data:`NEAR_NEGATIVE_SPAN` before a trigger are listed too
+    (the expert waited there; a robot greeting then is early): hard negatives.
     """
-    pos, neg, lead = [], [], []
+    pos, neg, lead, close = [], [], [], []
     for i in (range(len(ds.shards)) if shards is None else shards):
         sh = ds.shards[i]
         trig = np.asarray(sh["expert"][:, 0]) > 0
@@ -806,12 +817,12 @@ def sample_index(ds: EpisodeDataset, shards: Iterable[int] | None = None,
         busy = np.asarray(sh["busy"])
         trig_times = t[trig]
         if trig_times.size:
-            near = np.abs(t[:, None] - trig_times[None, :]).min(1) < margin
+            within_margin = np.abs(t[:, None] - trig_times[None, :]).min(1) < margin
         else:
-            near = np.zeros_like(trig)
+            within_margin = np.zeros_like(trig)
         steps = np.arange(sh.steps)
         pos.extend((i, s) for s in steps[trig])
-        neg.extend((i, s) for s in steps[~near & ~busy & ~trig])
+        neg.extend((i, s) for s in steps[~within_margin & ~busy & ~trig])
         if lead_in > 0 and trig_times.size:
             trig_steps = steps[trig]
             # The next trigger at or after each step (times are sorted within an episode).
@@ -820,9 +831,17 @@ def sample_index(ds: EpisodeDataset, shards: Iterable[int] | None = None,
             later = trig_steps[np.minimum(nxt, len(trig_steps) - 1)]
             ok &= (t[later] - t) <= lead_in + 1e-9  # on the step grid: "1.0 s" includes 1.0
             lead.extend((i, s, int(later[s])) for s in steps[ok])
+        if near and trig_times.size:
+            nxt = np.searchsorted(trig_times, t, side="right")  # the next trigger after t
+            has = nxt < trig_times.size
+            ahead = np.where(has, trig_times[np.minimum(nxt, trig_times.size - 1)] - t, np.inf)
+            lo, hi = NEAR_NEGATIVE_SPAN
+            ok = has & ~busy & ~trig & (ahead > lo + 1e-9) & (ahead <= hi + 1e-9)
+            close.extend((i, s) for s in steps[ok])
     return SampleIndex(np.asarray(pos, np.int64).reshape(-1, 2),
                        np.asarray(neg, np.int64).reshape(-1, 2),
-                       np.asarray(lead, np.int64).reshape(-1, 3))
+                       np.asarray(lead, np.int64).reshape(-1, 3),
+                       np.asarray(close, np.int64).reshape(-1, 2))
 
 
 def split_by_seed(ds: EpisodeDataset, val_fraction: float, seed: int = 0
@@ -856,15 +875,28 @@ class WindowSamples:
             its slots are another frame's) and ``lead_in = 1``: the loss trains only *how* to
             greet on them, never *when* (:func:`policies.model.losses.tfvt_loss`). 0: none
             (the paper).
+        near_negatives_per_positive: in balanced mode, each epoch also holds this many
+            negatives per positive drawn from the steps just before an expert trigger
+            (:data:`NEAR_NEGATIVE_SPAN`), beside the ``negatives_per_positive`` drawn from
+            all negatives, where those steps are rare: they teach that a greeting a second
+            early is wrong. 0: none (the paper's random negatives).
     """
 
     def __init__(self, ds: EpisodeDataset, shards: Sequence[int] | None, history: int,
                  balanced: bool, seed: int = 0, negatives_per_positive: float = 1.0,
-                 packed_features: bool = False, lead_in: float = 0.0):
+                 packed_features: bool = False, lead_in: float = 0.0,
+                 near_negatives_per_positive: float = 0.0):
         if negatives_per_positive <= 0:
             raise ValueError(f"negatives_per_positive must be > 0, got {negatives_per_positive}")
         if not lead_in >= 0:
             raise ValueError(f"lead_in must be >= 0 seconds, got {lead_in}")
+        if not near_negatives_per_positive >= 0:
+            raise ValueError(f"near_negatives_per_positive must be >= 0, got "
+                             f"{near_negatives_per_positive}")
+        if lead_in > 0 and near_negatives_per_positive > 0:
+            # A step just before a greeting would be labelled both "greet this way" and "wait".
+            raise ValueError("lead_in and near_negatives_per_positive label the same steps "
+                             "two ways: use one of them")
         self.ds = ds
         self.packed_features = packed_features
         self.history = history
@@ -872,7 +904,9 @@ class WindowSamples:
         self.seed = seed
         self.negatives_per_positive = negatives_per_positive
         self.lead_in = float(lead_in)
-        self.index = sample_index(ds, shards, lead_in=self.lead_in)
+        self.near_negatives_per_positive = float(near_negatives_per_positive)
+        self.index = sample_index(ds, shards, lead_in=self.lead_in,
+                                  near=self.balanced and self.near_negatives_per_positive > 0)
         self.set_epoch(0)
 
     def set_epoch(self, epoch: int) -> None:
@@ -885,6 +919,11 @@ class WindowSamples:
             negs = idx.negatives[np.sort(pick)]
         else:
             negs = idx.negatives
+        want_near = int(round(self.near_negatives_per_positive * len(idx.positives)))
+        if self.balanced and want_near > 0 and len(idx.near):
+            rng = np.random.default_rng([self.seed, epoch, 1])
+            pick = rng.choice(len(idx.near), size=min(want_near, len(idx.near)), replace=False)
+            negs = np.concatenate([negs, idx.near[np.sort(pick)]])
         self.items = np.concatenate([idx.positives, negs, idx.lead_ins[:, :2]])
         # The step whose expert label a sample carries: its own, or a lead-in's trigger.
         self.label_steps = np.concatenate([idx.positives[:, 1], negs[:, 1],

@@ -306,6 +306,9 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
         raise CliError(f"--processes: expected at least 1, got {args.processes}")
     if args.dagger and args.resume:
         raise CliError("--resume: not supported with --dagger (use --overwrite to redo a run)")
+    if args.lead_in and args.near_negatives:
+        raise CliError("--near-negatives: not with --lead-in (the steps before a greeting would "
+                       "be labelled both 'greet this way' and 'wait'): use one of them")
     if args.dagger and args.dagger_episodes < 1:
         raise CliError(f"--dagger-episodes: expected at least 1, got {args.dagger_episodes}")
     kwargs = dict(preset=args.preset, ablate=args.ablate, history=args.history,
@@ -313,7 +316,8 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
                   seed=args.seed, device=args.device,
                   negatives_per_positive=args.negatives_per_positive, dropout=args.dropout,
                   weight_decay=args.weight_decay, action_targets=args.action_targets,
-                  processes=args.processes, lead_in=args.lead_in, command=_command_line(args))
+                  processes=args.processes, lead_in=args.lead_in,
+                  near_negatives=args.near_negatives, command=_command_line(args))
     if args.device == "cuda":
         import torch
 
@@ -565,11 +569,15 @@ def cmd_make_pretrained(args: argparse.Namespace) -> int:
     if args.online_episodes < 0:
         raise CliError(f"--online-episodes: expected an integer >= 0, got "
                        f"{args.online_episodes}")
+    if args.lead_in and args.near_negatives:
+        raise CliError("--near-negatives: not with --lead-in (the steps before a greeting would "
+                       "be labelled both 'greet this way' and 'wait'): use one of them")
     make_pretrained(args.out, episodes=args.episodes, test_episodes=args.test_episodes,
                     online_episodes=args.online_episodes, epochs=args.epochs, seed=args.seed,
                     install=args.install, progress=not args.no_progress,
                     command=_command_line(args), lead_in=args.lead_in, lr=args.lr,
-                    lr_schedule=args.lr_schedule, train_only=args.train_only)
+                    lr_schedule=args.lr_schedule, train_only=args.train_only,
+                    near_negatives=args.near_negatives)
     if args.train_only:
         print(f"trained and exported: {Path(args.out) / 'export'} (nothing scored on a test seed)")
         return 0
@@ -704,6 +712,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lead-in", type=_non_negative_float, default=0.0, metavar="SECONDS",
                    help="also train how to greet (the category, never when) on the steps this "
                         "long before each expert greeting (0: only at the greeting, as the paper)")
+    p.add_argument("--near-negatives", type=_non_negative_float, default=0.0, metavar="K",
+                   help="also K negatives per positive in each epoch from the idle steps 0.5-3 s "
+                        "before an expert greeting, where greeting is early (0: none, as the "
+                        "paper's random negatives)")
     p.add_argument("--processes", type=int, default=None,
                    help="data-parallel training processes, one thread each (default: 2 where "
                         "2 cores are usable and the run has >= 20000 samples, else 1)")
@@ -876,6 +888,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lead-in", type=_non_negative_float, default=0.0, metavar="SECONDS",
                    help="train how to greet on the steps this long before each expert greeting "
                         "(train-bc --lead-in; 0: none, the shipped model's recipe)")
+    p.add_argument("--near-negatives", type=_non_negative_float, default=0.0, metavar="K",
+                   help="also K negatives per positive from the idle steps 0.5-3 s before an "
+                        "expert greeting (train-bc --near-negatives; 0: none)")
     p.add_argument("--lr", type=_positive_float, default=6e-4,
                    help="Adam learning rate (the peak one under --lr-schedule cosine)")
     p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="cosine",

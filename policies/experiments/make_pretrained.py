@@ -67,6 +67,11 @@ LEAD_IN = 0.0
 re-made with 1.0 s scored better offline but not online (docs/pretrained_notes.md, "Tried:
 lead-in samples")."""
 
+NEAR_NEGATIVES = 0.0
+"""Negatives per positive drawn, in each epoch, from the idle steps 0.5-3 s before an expert
+greeting (:func:`policies.train.runs.train_run`'s ``near_negatives``), beside the
+``negatives_per_positive`` random ones."""
+
 LR = 6e-4
 """Adam's peak learning rate of the shipped recipe (Table I ``small``'s, chosen there on
 validation)."""
@@ -81,7 +86,8 @@ def _offline_row(res: dict[str, Any]) -> dict[str, Any]:
             "trigger_only": {k: res["trigger_only"][k] for k in keep},
             "actor_only": {k: res["actor_only"].get(k) for k in keep},
             "event_busy": {k: res.get("event_busy", {}).get(k)
-                           for k in ("precision", "recall", "f1")},
+                           for k in ("precision", "recall", "f1", "tp", "n_pred", "n_expert",
+                                     "blocked", "early")},
             "category_agreement": res.get("category_agreement")}
 
 
@@ -89,12 +95,13 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
                     test_episodes: int = 60, online_episodes: int = 100, epochs: int = EPOCHS,
                     seed: int = 0, install: bool = False, progress: bool = True,
                     command: str = "", lead_in: float = LEAD_IN, lr: float = LR,
-                    lr_schedule: str = LR_SCHEDULE, train_only: bool = False
-                    ) -> dict[str, Any]:
+                    lr_schedule: str = LR_SCHEDULE, train_only: bool = False,
+                    near_negatives: float = NEAR_NEGATIVES) -> dict[str, Any]:
     """Make the pretrained TFVT in ``out`` (see the module docstring); returns its record.
 
     ``lr`` and ``lr_schedule`` are the behaviour-cloning run's Adam (peak) learning rate and
-    :attr:`policies.train.bc.BCConfig.lr_schedule`. ``train_only``: stop after the export,
+    :attr:`policies.train.bc.BCConfig.lr_schedule`; ``lead_in`` and ``near_negatives`` are
+    :func:`policies.train.runs.train_run`'s. ``train_only``: stop after the export,
     before anything is scored on a test episode or user-study seed (the test episodes are
     generated, unread), so that a candidate recipe can be compared with the shipped one on
     validation seeds first; a later call without it resumes from there.
@@ -104,7 +111,8 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
     for lob in LOBBIES:
         for split, n in (("train", episodes), ("test", test_episodes)):
             check_dataset(out, out / "data" / f"{lob}_{split}", n, SEEDS[lob][split])
-    check_run(out, out / "run", epochs, seed, lr_schedule=lr_schedule, lr=lr, lead_in=lead_in)
+    check_run(out, out / "run", epochs, seed, lr_schedule=lr_schedule, lr=lr, lead_in=lead_in,
+              near_negatives=near_negatives)
     for lob in LOBBIES:
         check_study(out, out / f"online_{lob}", online_episodes, SEEDS[lob]["online"])
     out.mkdir(parents=True, exist_ok=True)
@@ -126,7 +134,7 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
     if not (run / "manifest.json").is_file():
         train_run([data[lob]["train"] for lob in LOBBIES], run, epochs=epochs, seed=seed,
                   progress=progress, resume=run.exists(), command=command, lead_in=lead_in,
-                  lr=lr, lr_schedule=lr_schedule)
+                  lr=lr, lr_schedule=lr_schedule, near_negatives=near_negatives)
     stamps["train"] = time.perf_counter() - t
     export = out / "export"
     pt = export / f"{WEIGHTS_NAME}.pt"
@@ -179,7 +187,7 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
     save_json(out / "manifest.json", provenance(
         "make-pretrained", command, episodes=episodes, test_episodes=test_episodes,
         online_episodes=online_episodes, epochs=epochs, seed=seed, lead_in=lead_in, lr=lr,
-        lr_schedule=lr_schedule, seeds=SEEDS,
+        lr_schedule=lr_schedule, near_negatives=near_negatives, seeds=SEEDS,
         installed=install, wall_seconds=time.perf_counter() - t0, stage_seconds=stamps))
     return pretrained_record(pt)
 
@@ -200,6 +208,16 @@ def _lr_text(bc_config: dict[str, Any]) -> str:
     if bc_config.get("lr_schedule", "constant") == "cosine":
         return f"from {bc_config['lr']:.0e} to 0 by a cosine"
     return f"at {bc_config['lr']:.0e}"
+
+
+def _event_losses(lobby: str, eb: dict[str, Any]) -> str:
+    """"a_lobby: 40 of 152 greetings missed, 12 of them while busy ..." ("" without counts)."""
+    if eb.get("blocked") is None or eb.get("n_expert") is None:
+        return ""
+    missed, false = eb["n_expert"] - eb["tp"], eb["n_pred"] - eb["tp"]
+    return (f"{lobby}: {missed} of {eb['n_expert']} expert greetings missed, {eb['blocked']} of "
+            f"them while the robot was busy with an earlier action; {false} of "
+            f"{eb['n_pred']} greetings false, {eb['early']} of them 0.5-3 s early")
 
 
 def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
@@ -230,6 +248,9 @@ def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
         "positive, "
         + (f"the steps up to {tr['lead_in_s']:g} s before each expert greeting as lead-in "
            "samples (how to greet only; `train-bc --lead-in`), " if tr.get("lead_in_s") else "")
+        + (f"{tr['near_negatives_per_positive']:g} more per positive from the idle steps "
+           "0.5-3 s before an expert greeting (`train-bc --near-negatives`), "
+           if tr.get("near_negatives_per_positive") else "")
         + f"{tr['processes']} processes; {tr['train_samples_per_epoch']} samples per epoch, "
         f"{tr['wall_seconds'] / 60:.0f} min ({tr['samples_per_second']:.0f} samples/s); best "
         f"epoch {tr['best_epoch']} by validation trigger AP ({tr['best_val_trigger_ap']:.3f}).",
@@ -252,6 +273,9 @@ def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
                      f"{_f(t['recall'])} | {_f(t['ap'])} | {_f(t['ar'])} | {_f(t['f1'])} | "
                      f"{_f(o['actor_only']['f1'])} | {_f(o['event_busy']['f1'])} | "
                      f"{_f(o['category_agreement'])} |")
+    losses = [_event_losses(lob, res["offline"][lob]["event_busy"]) for lob in LOBBIES]
+    if all(losses):
+        lines += ["", "Where the event level loses greetings (busy): " + "; ".join(losses) + "."]
     lines += ["", "## Simulated user study (held-out seeds)", "",
               "Each policy on the same seeded episodes; value [95% bootstrap interval]. Success: "
               "receptive visitors the robot engaged; annoyance: responses that were annoyed; "

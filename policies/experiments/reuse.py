@@ -45,12 +45,13 @@ def check_dataset(out: Path, d: Path, episodes: int, first_seed: int,
 
 def check_run(out: Path, run: Path, epochs: int, seed: int,
               lr_schedule: str = "constant", lr: float | None = None,
-              lead_in: float = 0.0) -> None:
+              lead_in: float = 0.0, near_negatives: float = 0.0) -> None:
     """Refuse the finished training run ``run`` (under ``out``) unless trained as asked.
 
     ``lr_schedule``: :attr:`policies.train.bc.BCConfig.lr_schedule`; runs made before it
     existed trained at a constant rate. ``lr``: Adam's (peak) rate; None: not checked.
-    ``lead_in``: :func:`policies.train.runs.train_run`'s (runs made before it had none).
+    ``lead_in``, ``near_negatives``: :func:`policies.train.runs.train_run`'s (runs made before
+    they existed had none).
     """
     if not (run / "manifest.json").is_file():
         return
@@ -64,6 +65,8 @@ def check_run(out: Path, run: Path, epochs: int, seed: int,
         _refuse(out, f"run {run.name!r}", "lr", trained["lr"], lr)
     _refuse(out, f"run {run.name!r}", "lead_in", float(manifest.get("lead_in_s", 0.0)),
             float(lead_in))
+    _refuse(out, f"run {run.name!r}", "near_negatives",
+            float(manifest.get("near_negatives_per_positive", 0.0)), float(near_negatives))
 
 
 def check_video_run(out: Path, run: Path, epochs: int, seed: int) -> None:

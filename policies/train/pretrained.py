@@ -157,7 +157,7 @@ def export_pretrained(run: str | os.PathLike[str], dest: str | os.PathLike[str],
         "command", "created", "preset", "history", "bc_config", "best_epoch",
         "best_val_trigger_ap", "train_samples_per_epoch", "val_samples", "wall_seconds",
         "processes", "samples_per_second", "negatives_per_positive", "lead_in_s",
-        "lobby_sim_version", "torch_version")}
+        "near_negatives_per_positive", "lobby_sim_version", "torch_version")}
     training["splits"] = [{"scenario": s["data"]["scenario"], "train_seeds": s["train_seeds"],
                            "val_seeds": s["val_seeds"]} for s in manifest["splits"]]
     record = {"name": name, "format": 1, "model_config": trained.config.to_dict(),

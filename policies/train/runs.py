@@ -115,7 +115,8 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
               action_targets: str = "expert", overwrite: bool = False,
               in_progress: bool = False, max_episodes: int | None = None,
               processes: int | None = None, encoder: str = "transformer",
-              lr_schedule: str = "constant", lead_in: float = 0.0) -> dict[str, Any]:
+              lr_schedule: str = "constant", lead_in: float = 0.0,
+              near_negatives: float = 0.0) -> dict[str, Any]:
     """Behaviour-clone TFVT on the union of ``data`` directories; return the manifest.
 
     ``out`` must be missing or empty unless ``resume`` (continue from ``out/last.pt``) or
@@ -145,6 +146,11 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
     ``lead_in``: seconds; the training epochs also hold the steps this long before each expert
     trigger, which teach *how* to greet only (:class:`envs.dataset.WindowSamples`); 0 = none,
     as the paper. Validation never holds them, so the kept checkpoint is chosen as before.
+
+    ``near_negatives``: per positive, the training epochs also hold this many negatives drawn
+    from the idle steps 0.5-3 s before an expert trigger (a greeting there is early;
+    :class:`envs.dataset.WindowSamples`'s ``near_negatives_per_positive``); 0 = none, as the
+    paper. Validation draws its negatives as before.
 
     ``max_episodes``: use only the first ``max_episodes`` episodes (by seed) of each dataset,
     split by :func:`nested_split` (not :func:`envs.dataset.split_by_seed`), so that runs with
@@ -195,7 +201,8 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
         # Packed features: a window's valid tokens only (a dense one is ~91% padding).
         train_sets.append(WindowSamples(ds, tr, history, balanced=True, seed=seed,
                                         negatives_per_positive=negatives_per_positive,
-                                        packed_features=True, lead_in=lead_in))
+                                        packed_features=True, lead_in=lead_in,
+                                        near_negatives_per_positive=near_negatives))
         val_sets.append(WindowSamples(ds, va, history, balanced=True, seed=seed + 1,
                                       negatives_per_positive=VAL_NEGATIVES_PER_POSITIVE,
                                       packed_features=True))
@@ -240,6 +247,7 @@ def train_run(data: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str
         "lobby_sim_version": __version__, "torch_version": torch.__version__,
         "train_samples_per_epoch": len(train_ds), "val_samples": len(val_ds),
         "negatives_per_positive": negatives_per_positive, "lead_in_s": float(lead_in),
+        "near_negatives_per_positive": float(near_negatives),
         "max_episodes": None if max_episodes is None else int(max_episodes),
         "split": "split_by_seed" if max_episodes is None else "nested",
         "best_epoch": result["best_epoch"], "best_val_trigger_ap": result["best_value"],

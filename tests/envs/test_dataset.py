@@ -199,6 +199,48 @@ def test_lead_in_steps_precede_a_trigger_and_carry_its_action(dataset):
         WindowSamples(ds, None, 10, balanced=True, lead_in=-1.0)
 
 
+def test_near_negatives_are_idle_steps_just_too_early_to_greet(dataset):
+    ds = EpisodeDataset(dataset)
+    assert len(sample_index(ds).near) == 0  # none unless asked for (the paper's sampling)
+    idx = sample_index(ds, near=True)
+    want = set()
+    for i, sh in enumerate(ds.shards):
+        e, t, busy = np.asarray(sh["expert"][:, 0]), np.asarray(sh["time"]), sh["busy"]
+        trig = t[e > 0]
+        for step in range(sh.steps):
+            ahead = trig[trig > t[step]] - t[step]
+            # 0.5 s or less before a greeting counts as on time (the event metric's window).
+            if e[step] == 0 and not busy[step] and ahead.size and 0.5 < ahead[0] <= 3.0:
+                want.add((i, step))
+    assert len(want) > 0
+    assert {tuple(x) for x in idx.near.tolist()} == want
+    # Some of them lie inside the 1 s margin that keeps ordinary negatives off the triggers.
+    assert want - {tuple(x) for x in idx.negatives.tolist()}
+    plain = WindowSamples(ds, None, 10, balanced=True, seed=0)
+    train = WindowSamples(ds, None, 10, balanced=True, seed=0, near_negatives_per_positive=1.0)
+    n_pos = len(idx.positives)
+    extra = min(n_pos, len(want))
+    assert len(train) == len(plain) + extra
+    np.testing.assert_array_equal(train.items[:len(plain)], plain.items)  # the same draws
+    added = {tuple(x) for x in train.items[len(plain):].tolist()}
+    assert len(added) == extra and added <= want
+    for k in range(len(plain), len(train)):
+        sample = train[k]  # a negative: no greeting, no target, the NULL action
+        assert sample["trigger"] == 0.0 and not sample["targets"].any()
+        assert sample["action"] == 0
+    first = train.items[len(plain):].copy()
+    train.set_epoch(1)
+    if len(want) > extra:
+        assert not np.array_equal(first, train.items[len(train) - extra:])  # fresh each epoch
+    # Testing keeps the paper's samples: near negatives never change a test set.
+    test = WindowSamples(ds, None, 10, balanced=False, near_negatives_per_positive=1.0)
+    assert len(test) == n_pos + len(idx.negatives)
+    with pytest.raises(ValueError, match="near_negatives_per_positive"):
+        WindowSamples(ds, None, 10, balanced=True, near_negatives_per_positive=-1.0)
+    with pytest.raises(ValueError, match="use one of them"):
+        WindowSamples(ds, None, 10, balanced=True, lead_in=1.0, near_negatives_per_positive=1.0)
+
+
 def test_parallel_workers_and_lobbies_give_the_same_shards(tmp_path, dataset):
     # The fixture ran its 3 episodes as 3 lobbies of one vector env; 2 workers split them
     # into tasks of 2 and 1; lobbies=1 runs each episode in a single env.

@@ -107,8 +107,9 @@ def test_make_pretrained_defaults_to_the_recipe_and_refuses_nan(capsys):
     from policies.experiments import make_pretrained as recipe
 
     args = build_parser().parse_args(["make-pretrained"])
-    assert (args.episodes, args.epochs, args.lead_in, args.lr, args.lr_schedule) == (
-        recipe.EPISODES, recipe.EPOCHS, recipe.LEAD_IN, recipe.LR, recipe.LR_SCHEDULE)
+    assert (args.episodes, args.epochs, args.lead_in, args.lr, args.lr_schedule,
+            args.near_negatives) == (recipe.EPISODES, recipe.EPOCHS, recipe.LEAD_IN, recipe.LR,
+                                     recipe.LR_SCHEDULE, recipe.NEAR_NEGATIVES)
     with pytest.raises(SystemExit):
         build_parser().parse_args(["make-pretrained", "--lead-in", "nan"])
     assert "argument --lead-in: expected a finite number >= 0" in capsys.readouterr().err

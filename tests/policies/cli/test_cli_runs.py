@@ -79,6 +79,27 @@ def test_train_bc_lead_in_trains_more_samples_and_is_recorded(made, tmp_path, ca
     assert not (tmp_path / "bad").exists()
 
 
+def test_train_bc_near_negatives_train_more_negatives_and_are_recorded(made, tmp_path,
+                                                                        capsys):
+    data, _ = made
+    runs = {}
+    for name, extra in (("plain", []), ("near", ["--near-negatives", "1"])):
+        assert main(["train-bc", "--data", str(data), "--out", str(tmp_path / name), "--epochs",
+                     "1", "--batch-size", "8", "--seed", "3", *extra]) == 0
+        runs[name] = json.loads((tmp_path / name / "manifest.json").read_text())
+    plain, made_with = runs["plain"], runs["near"]
+    assert (plain["near_negatives_per_positive"], made_with["near_negatives_per_positive"]) == (
+        0.0, 1.0)
+    assert made_with["train_samples_per_epoch"] > plain["train_samples_per_epoch"]
+    assert made_with["val_samples"] == plain["val_samples"]
+    capsys.readouterr()
+    assert main(["train-bc", "--data", str(data), "--out", str(tmp_path / "both"),
+                 "--near-negatives", "1", "--lead-in", "1"]) == 2
+    err = _one_line(capsys)
+    assert "--near-negatives" in err and "--lead-in" in err
+    assert not (tmp_path / "both").exists()
+
+
 def test_train_bc_refuses_an_existing_run_folder(made, tmp_path, capsys):
     data, run = made
     run = _copy(run, tmp_path)

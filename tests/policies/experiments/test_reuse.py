@@ -46,6 +46,9 @@ def test_a_dataset_and_a_run_pass_at_their_settings_and_are_named_at_others(tmp_
     with pytest.raises(ValueError, match="its run 'run' has lead_in 0.0, this command asks for "
                                          "1.0"):
         check_run(tmp_path, run, 1, 3, lead_in=1.0)
+    with pytest.raises(ValueError, match="its run 'run' has near_negatives 0.0, this command "
+                                         "asks for 1.0"):
+        check_run(tmp_path, run, 1, 3, near_negatives=1.0)
 
 
 def test_make_pretrained_refuses_a_folder_of_other_episodes_before_any_work(tmp_path):
@@ -90,3 +93,13 @@ def test_make_pretrained_train_only_stops_before_any_test_seed_and_keeps_the_rec
                                          "0.0003"):
         make_pretrained(out, episodes=3, test_episodes=1, epochs=1, progress=False, lr=3e-4,
                         lr_schedule="cosine")
+
+
+def test_the_pretrained_report_says_where_the_event_level_loses_greetings():
+    from policies.experiments.make_pretrained import _event_losses
+
+    eb = {"tp": 110, "n_pred": 140, "n_expert": 150, "blocked": 12, "early": 9}
+    assert _event_losses("a_lobby", eb) == (
+        "a_lobby: 40 of 150 expert greetings missed, 12 of them while the robot was busy with an "
+        "earlier action; 30 of 140 greetings false, 9 of them 0.5-3 s early")
+    assert _event_losses("a_lobby", {"tp": 1, "n_pred": 1, "n_expert": 1}) == ""  # older record
