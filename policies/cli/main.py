@@ -551,7 +551,7 @@ def cmd_visualize(args: argparse.Namespace) -> int:
 
 
 def cmd_make_pretrained(args: argparse.Namespace) -> int:
-    """Re-make the shipped pretrained TFVT from nothing, seeded (about an hour on 2 cores).
+    """Re-make the shipped pretrained TFVT from nothing, seeded (about 70 minutes on 2 cores).
 
     Generates A- and B-lobby expert datasets with the robot's self-memory (--episodes per
     lobby for training, --test-episodes held out), behaviour-clones one TFVT on both (cpu
@@ -571,7 +571,8 @@ def cmd_make_pretrained(args: argparse.Namespace) -> int:
                        f"{args.online_episodes}")
     if args.lead_in and args.near_negatives:
         raise CliError("--near-negatives: not with --lead-in (the steps before a greeting would "
-                       "be labelled both 'greet this way' and 'wait'): use one of them")
+                       "be labelled both 'greet this way' and 'wait'): give --near-negatives 0 "
+                       "with --lead-in")
     make_pretrained(args.out, episodes=args.episodes, test_episodes=args.test_episodes,
                     online_episodes=args.online_episodes, epochs=args.epochs, seed=args.seed,
                     install=args.install, progress=not args.no_progress,
@@ -876,7 +877,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
     p = _command(sub, "make-pretrained", cmd_make_pretrained,
-                 "re-make the shipped pretrained TFVT from nothing (about an hour)")
+                 "re-make the shipped pretrained TFVT from nothing (about 70 minutes)")
     p.add_argument("--out", default="pretrained_out", help="output directory (a rerun resumes)")
     p.add_argument("--episodes", type=int, default=2560,
                    help="training episodes per lobby (a fifth of them validate)")
@@ -888,7 +889,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lead-in", type=_non_negative_float, default=0.0, metavar="SECONDS",
                    help="train how to greet on the steps this long before each expert greeting "
                         "(train-bc --lead-in; 0: none, the shipped model's recipe)")
-    p.add_argument("--near-negatives", type=_non_negative_float, default=0.0, metavar="K",
+    p.add_argument("--near-negatives", type=_non_negative_float, default=1.0, metavar="K",
                    help="also K negatives per positive from the idle steps 0.5-3 s before an "
                         "expert greeting (train-bc --near-negatives; 0: none)")
     p.add_argument("--lr", type=_positive_float, default=6e-4,

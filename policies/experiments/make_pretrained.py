@@ -2,12 +2,12 @@
 
 Seeded end to end: A- and B-lobby expert datasets with the robot's self-memory (env v1), one
 TFVT behaviour-cloned on both (cpu preset, D 512, :data:`EPOCHS` epochs at a learning rate
-falling from :data:`LR` to 0 by a cosine, :func:`policies.train.runs.train_run`'s defaults
-otherwise), exported as float16 files with thresholds chosen on its validation
-episodes (:func:`policies.train.pretrained.export_pretrained`), then scored offline on held-out
-test episodes of each lobby and in the simulated user study beside the reactive (wake-word)
-policy and the expert. ``--install`` copies the files into the package (``policies/weights/``)
-and the report to ``docs/pretrained.md``.
+falling from :data:`LR` to 0 by a cosine, :data:`NEAR_NEGATIVES` near negatives per positive,
+:func:`policies.train.runs.train_run`'s defaults otherwise), exported as float16 files with
+thresholds chosen on its validation episodes (:func:`policies.train.pretrained.export_pretrained`),
+then scored offline on held-out test episodes of each lobby and in the simulated user study
+beside the reactive (wake-word) policy and the expert. ``--install`` copies the files into the
+package (``policies/weights/``) and the report to ``docs/pretrained.md``.
 
 Layout of ``OUT``::
 
@@ -53,10 +53,10 @@ SEEDS = {"a_lobby": {"train": 200_000, "test": 250_000, "online": 270_000},
 demo's (0-170 000 and 90 000), so the demo's user study is held out from this model too."""
 
 EPISODES = 2560
-"""Training episodes per lobby (a fifth of them validate): with :data:`EPOCHS` epochs, about an
-hour on 2 idle cores in all. Chosen on validation seeds over 640 and 960
-(docs/pretrained_notes.md, "How the recipe was chosen"); the learning curve had not levelled off
-at 320 (docs/learning_curve.md)."""
+"""Training episodes per lobby (a fifth of them validate): with :data:`EPOCHS` epochs and
+:data:`NEAR_NEGATIVES`, about 70 minutes on 2 idle cores in all. Chosen on validation seeds over
+640 and 960 (docs/pretrained_notes.md, "How the recipe was chosen"); the learning curve had not
+levelled off at 320 (docs/learning_curve.md)."""
 
 EPOCHS = 12
 """Behaviour-cloning epochs of the shipped recipe (about 2.3 min each at :data:`EPISODES`)."""
@@ -67,10 +67,12 @@ LEAD_IN = 0.0
 re-made with 1.0 s scored better offline but not online (docs/pretrained_notes.md, "Tried:
 lead-in samples")."""
 
-NEAR_NEGATIVES = 0.0
+NEAR_NEGATIVES = 1.0
 """Negatives per positive drawn, in each epoch, from the idle steps 0.5-3 s before an expert
 greeting (:func:`policies.train.runs.train_run`'s ``near_negatives``), beside the
-``negatives_per_positive`` random ones."""
+``negatives_per_positive`` random ones. Chosen on validation over none (docs/pretrained_notes.md,
+"Near negatives"): event F1 (busy) on the validation episodes 0.741 -> 0.773 (A), 0.651 -> 0.685
+(B), user-study success on validation seeds 63% -> 65% (A), 55% -> 62% (B)."""
 
 LR = 6e-4
 """Adam's peak learning rate of the shipped recipe (Table I ``small``'s, chosen there on

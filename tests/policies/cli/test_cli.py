@@ -113,3 +113,11 @@ def test_make_pretrained_defaults_to_the_recipe_and_refuses_nan(capsys):
     with pytest.raises(SystemExit):
         build_parser().parse_args(["make-pretrained", "--lead-in", "nan"])
     assert "argument --lead-in: expected a finite number >= 0" in capsys.readouterr().err
+
+
+def test_make_pretrained_with_lead_in_asks_to_turn_the_near_negatives_off(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["make-pretrained", "--out", str(out), "--lead-in", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "give --near-negatives 0 with --lead-in" in err
+    assert not out.exists()
