@@ -58,41 +58,33 @@ def test_train_bc_lr_schedule_reaches_the_run_and_offers_every_schedule(made, tm
     assert tuple(option.choices) == LR_SCHEDULES
 
 
-def test_train_bc_lead_in_trains_more_samples_and_is_recorded(made, tmp_path, capsys):
+@pytest.mark.parametrize("option, value, key", [("--lead-in", "1.0", "lead_in_s"),
+                                                ("--near-negatives", "1",
+                                                 "near_negatives_per_positive")])
+def test_train_bc_extra_training_samples_are_trained_and_recorded(made, tmp_path, capsys,
+                                                                  option, value, key):
     data, _ = made
     # Split seed 3 trains on the episode whose greetings come while the robot is idle.
     runs = {}
-    for name, extra in (("plain", []), ("lead", ["--lead-in", "1.0"])):
+    for name, extra in (("plain", []), ("extra", [option, value])):
         assert main(["train-bc", "--data", str(data), "--out", str(tmp_path / name), "--epochs",
                      "1", "--batch-size", "8", "--seed", "3", *extra]) == 0
         runs[name] = json.loads((tmp_path / name / "manifest.json").read_text())
-    plain, made_with = runs["plain"], runs["lead"]
-    assert (plain["lead_in_s"], made_with["lead_in_s"]) == (0.0, 1.0)
-    # The same decisions, plus the steps before the expert's greetings; validation unchanged.
+    plain, made_with = runs["plain"], runs["extra"]
+    assert (plain[key], made_with[key]) == (0.0, float(value))
+    # The same decisions plus steps before the expert's greetings (lead-ins: how to greet;
+    # near negatives: not yet); validation unchanged.
     assert made_with["train_samples_per_epoch"] > plain["train_samples_per_epoch"]
     assert made_with["val_samples"] == plain["val_samples"]
     capsys.readouterr()
     with pytest.raises(SystemExit):
-        main(["train-bc", "--data", str(data), "--out", str(tmp_path / "bad"), "--lead-in",
-              "-1"])
-    assert "argument --lead-in: expected a finite number >= 0, got -1" in capsys.readouterr().err
+        main(["train-bc", "--data", str(data), "--out", str(tmp_path / "bad"), option, "-1"])
+    assert f"argument {option}: expected a finite number >= 0, got -1" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
 
 
-def test_train_bc_near_negatives_train_more_negatives_and_are_recorded(made, tmp_path,
-                                                                        capsys):
+def test_train_bc_refuses_lead_in_with_near_negatives(made, tmp_path, capsys):
     data, _ = made
-    runs = {}
-    for name, extra in (("plain", []), ("near", ["--near-negatives", "1"])):
-        assert main(["train-bc", "--data", str(data), "--out", str(tmp_path / name), "--epochs",
-                     "1", "--batch-size", "8", "--seed", "3", *extra]) == 0
-        runs[name] = json.loads((tmp_path / name / "manifest.json").read_text())
-    plain, made_with = runs["plain"], runs["near"]
-    assert (plain["near_negatives_per_positive"], made_with["near_negatives_per_positive"]) == (
-        0.0, 1.0)
-    assert made_with["train_samples_per_epoch"] > plain["train_samples_per_epoch"]
-    assert made_with["val_samples"] == plain["val_samples"]
-    capsys.readouterr()
     assert main(["train-bc", "--data", str(data), "--out", str(tmp_path / "both"),
                  "--near-negatives", "1", "--lead-in", "1"]) == 2
     err = _one_line(capsys)
