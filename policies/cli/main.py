@@ -286,6 +286,14 @@ def cmd_generate(args: argparse.Namespace) -> int:
 # train-bc / evaluate
 
 
+def _check_lead_in_alone(args: argparse.Namespace) -> None:
+    """Refuse --lead-in with --near-negatives (train-bc, make-pretrained), before any work."""
+    if args.lead_in and args.near_negatives:
+        raise CliError("--near-negatives: not with --lead-in (the steps before a greeting would "
+                       "be labelled both 'greet this way' and 'wait'): give --near-negatives 0 "
+                       "with --lead-in")
+
+
 def cmd_train_bc(args: argparse.Namespace) -> int:
     """Behaviour-clone TFVT on one or more datasets (optionally with DAgger rounds).
 
@@ -306,9 +314,7 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
         raise CliError(f"--processes: expected at least 1, got {args.processes}")
     if args.dagger and args.resume:
         raise CliError("--resume: not supported with --dagger (use --overwrite to redo a run)")
-    if args.lead_in and args.near_negatives:
-        raise CliError("--near-negatives: not with --lead-in (the steps before a greeting would "
-                       "be labelled both 'greet this way' and 'wait'): use one of them")
+    _check_lead_in_alone(args)
     if args.dagger and args.dagger_episodes < 1:
         raise CliError(f"--dagger-episodes: expected at least 1, got {args.dagger_episodes}")
     kwargs = dict(preset=args.preset, ablate=args.ablate, history=args.history,
@@ -569,10 +575,7 @@ def cmd_make_pretrained(args: argparse.Namespace) -> int:
     if args.online_episodes < 0:
         raise CliError(f"--online-episodes: expected an integer >= 0, got "
                        f"{args.online_episodes}")
-    if args.lead_in and args.near_negatives:
-        raise CliError("--near-negatives: not with --lead-in (the steps before a greeting would "
-                       "be labelled both 'greet this way' and 'wait'): give --near-negatives 0 "
-                       "with --lead-in")
+    _check_lead_in_alone(args)
     make_pretrained(args.out, episodes=args.episodes, test_episodes=args.test_episodes,
                     online_episodes=args.online_episodes, epochs=args.epochs, seed=args.seed,
                     install=args.install, progress=not args.no_progress,
