@@ -180,6 +180,10 @@ def evaluate_validation(run: str | os.PathLike[str], progress: bool = True
     run, manifest, library, model = _open_run(run)
     scenarios = dict.fromkeys(s["data"].get("scenario") for s in run_splits(run, manifest)
                               if s["val_seeds"])
+    if not scenarios:  # e.g. the shipped model: its record names no training episodes
+        raise RunError(f"{run / 'manifest.json'}: the run has no validation episodes to score"
+                       " (expected a train-bc run that kept some; the shipped model's are not"
+                       " shipped, `make-pretrained --out OUT` makes them in OUT/run)")
     out: dict[str, dict[str, Any]] = {}
     for scenario in scenarios:
         sets, what = validation_sets(run, manifest, scenario)

@@ -77,6 +77,13 @@ def test_generate_train_evaluate_round_trip(tmp_path, capsys):
         assert "--data / --validation: expected exactly one" in err and "\n" not in err
 
 
+def test_evaluate_validation_of_the_shipped_model_says_it_has_no_episodes(capsys):
+    # Its record names no training episodes: an empty report with exit 0 would read as success.
+    assert main(["evaluate", "--run", "pretrained", "--validation"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no validation episodes to score" in err and "\n" not in err
+
+
 def test_dagger_round_relabels_learner_rollouts_with_the_expert(tmp_path):
     data, run = tmp_path / "d", tmp_path / "run"
     small = ["--set", "sensor.feature_dim=16", "--set", "episode.seconds=20"]
