@@ -226,26 +226,30 @@ def format_report(res: dict[str, Any], run, data, on: str | None = None) -> str:
         lines.append(f"| {mode} | {m['precision']:.3f} | {m['recall']:.3f} | {ap} | {ar} | "
                      f"{m['f1']:.3f} |")
     ev, eb = res["event"], res["event_busy"]
+    losses = event_losses(eb)
     lines += ["", f"Event level (a trigger within ±0.5 s of the expert's): precision "
               f"{ev['precision']:.3f}, recall {ev['recall']:.3f}, F1 {ev['f1']:.3f} counting "
               f"every firing step; as the robot acts (busy for the picked action's duration "
               f"after it fires, so the steps inside start nothing): precision "
               f"{eb['precision']:.3f}, recall {eb['recall']:.3f}, F1 {eb['f1']:.3f}."
-              + _event_losses(eb),
+              + (f" Where it loses greetings: {losses}." if losses else ""),
               f"Action-category agreement with the expert at its triggers: "
               f"{res['category_agreement']:.3f} (categories: {', '.join(CATEGORIES)})."]
     return "\n".join(lines) + "\n"
 
 
-def _event_losses(eb: dict[str, Any]) -> str:
-    """Why the busy event score loses greetings, in words ("" for results without the counts)."""
-    if "blocked" not in eb:
+def event_losses(eb: dict[str, Any]) -> str:
+    """Why the busy event score loses greetings, in words ("" for results without the counts).
+
+    E.g. "40 of 150 expert greetings missed, 12 of them while the robot was busy with an earlier
+    action; 30 of 140 greetings false, 9 of them 0.5-3 s early".
+    """
+    if eb.get("blocked") is None or eb.get("n_expert") is None:
         return ""
-    missed = int(eb["n_expert"]) - int(eb["tp"])
-    false = int(eb["n_pred"]) - int(eb["tp"])
-    return (f" Of its {missed} missed greetings, {eb['blocked']} fell while the robot was busy "
-            f"with an earlier action (it fired within the window); of its {false} false ones, "
-            f"{eb['early']} came 0.5-3 s before an expert greeting (early).")
+    missed, false = int(eb["n_expert"]) - int(eb["tp"]), int(eb["n_pred"]) - int(eb["tp"])
+    return (f"{missed} of {eb['n_expert']} expert greetings missed, {eb['blocked']} of them "
+            f"while the robot was busy with an earlier action; {false} of {eb['n_pred']} "
+            f"greetings false, {eb['early']} of them 0.5-3 s early")
 
 
 def pr_curve_png(scores: Sequence[float], labels: Sequence[float], path) -> None:

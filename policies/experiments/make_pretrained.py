@@ -33,7 +33,7 @@ from typing import Any
 from envs.dataset import generate
 from lobby_sim.atomic_write import save_json, save_text
 from policies.common.provenance import provenance
-from policies.eval.offline import evaluate_run
+from policies.eval.offline import evaluate_run, event_losses
 from policies.eval.online import evaluate_online, markdown_table
 from policies.experiments.reuse import check_dataset, check_run, check_study
 from policies.train.pretrained import (
@@ -212,16 +212,6 @@ def _lr_text(bc_config: dict[str, Any]) -> str:
     return f"at {bc_config['lr']:.0e}"
 
 
-def _event_losses(lobby: str, eb: dict[str, Any]) -> str:
-    """"a_lobby: 40 of 152 greetings missed, 12 of them while busy ..." ("" without counts)."""
-    if eb.get("blocked") is None or eb.get("n_expert") is None:
-        return ""
-    missed, false = eb["n_expert"] - eb["tp"], eb["n_pred"] - eb["tp"]
-    return (f"{lobby}: {missed} of {eb['n_expert']} expert greetings missed, {eb['blocked']} of "
-            f"them while the robot was busy with an earlier action; {false} of "
-            f"{eb['n_pred']} greetings false, {eb['early']} of them 0.5-3 s early")
-
-
 def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
     """docs/pretrained.md: what the shipped model is, how it was made, how well it does."""
     tr = record["training"]
@@ -275,9 +265,10 @@ def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
                      f"{_f(t['recall'])} | {_f(t['ap'])} | {_f(t['ar'])} | {_f(t['f1'])} | "
                      f"{_f(o['actor_only']['f1'])} | {_f(o['event_busy']['f1'])} | "
                      f"{_f(o['category_agreement'])} |")
-    losses = [_event_losses(lob, res["offline"][lob]["event_busy"]) for lob in LOBBIES]
+    losses = [event_losses(res["offline"][lob]["event_busy"]) for lob in LOBBIES]
     if all(losses):
-        lines += ["", "Where the event level loses greetings (busy): " + "; ".join(losses) + "."]
+        lines += ["", "Where the event level loses greetings (busy): "
+                  + "; ".join(f"{lob}: {text}" for lob, text in zip(LOBBIES, losses)) + "."]
     lines += ["", "## Simulated user study (held-out seeds)", "",
               "Each policy on the same seeded episodes; value [95% bootstrap interval]. Success: "
               "receptive visitors the robot engaged; annoyance: responses that were annoyed; "

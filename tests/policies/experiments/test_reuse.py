@@ -95,11 +95,11 @@ def test_make_pretrained_train_only_stops_before_any_test_seed_and_keeps_the_rec
                         lr_schedule="cosine")
 
 
-def test_the_pretrained_report_says_where_the_event_level_loses_greetings():
-    from policies.experiments.make_pretrained import _event_losses
+def test_the_reports_say_where_the_event_level_loses_greetings():
+    from policies.eval.offline import event_losses
 
     eb = {"tp": 110, "n_pred": 140, "n_expert": 150, "blocked": 12, "early": 9}
-    assert _event_losses("a_lobby", eb) == (
-        "a_lobby: 40 of 150 expert greetings missed, 12 of them while the robot was busy with an "
+    assert event_losses(eb) == (
+        "40 of 150 expert greetings missed, 12 of them while the robot was busy with an "
         "earlier action; 30 of 140 greetings false, 9 of them 0.5-3 s early")
-    assert _event_losses("a_lobby", {"tp": 1, "n_pred": 1, "n_expert": 1}) == ""  # older record
+    assert event_losses({"tp": 1, "n_pred": 1, "n_expert": 1}) == ""  # older record
