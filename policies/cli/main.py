@@ -483,6 +483,48 @@ def cmd_evaluate_online(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_choose_threshold(args: argparse.Namespace) -> int:
+    """The threshold a BC robot acts at, chosen online on validation seeds, per lobby.
+
+    Each candidate H and the run's own max-F1 point run the simulated user study on the same
+    validation seeds (--seed, --episodes); the highest mean episode reward wins and is recorded
+    where the policy acts from (a pretrained model's record, a run's threshold cache), so
+    evaluate-online, visualize and finetune use it from then on. Table I's offline metrics keep
+    the max-F1 point. About 2 minutes per candidate and lobby at the defaults on 2 cores.
+    """
+    from envs.executors import make_executor
+    from lobby_sim.atomic_write import save_text
+    from policies.eval.acting import (
+        check_candidates,
+        choose_acting_threshold,
+        format_choice,
+        record_choice,
+    )
+
+    if args.episodes < 1:
+        raise CliError(f"--episodes: expected at least 1, got {args.episodes}")
+    if args.workers < 1:
+        raise CliError(f"--workers: expected at least 1, got {args.workers}")
+    try:
+        candidates = check_candidates(args.candidates)
+    except ValueError as exc:
+        raise CliError(f"--{exc}") from None
+    reports = []
+    with make_executor(args.workers, None) as executor:
+        for scenario in args.scenario:
+            choice = choose_acting_threshold(args.policy, scenario, candidates, args.episodes,
+                                             args.seed, executor, progress=not args.no_progress,
+                                             overrides=_overrides(args.set))
+            where = record_choice(args.policy, choice) if not args.dry_run else None
+            text = format_choice(choice)
+            reports.append(text)
+            print(text + (f"\nrecorded in {where}\n" if where else "\n(not recorded: "
+                                                                  "--dry-run)\n"))
+    if args.out:
+        save_text(args.out, f"<!-- {_command_line(args)} -->\n\n" + "\n".join(reports))
+    return 0
+
+
 # ------------------------------------------------------------------------------------------
 # table1 / visualize / demo
 
@@ -561,14 +603,15 @@ def cmd_make_pretrained(args: argparse.Namespace) -> int:
 
     Generates A- and B-lobby expert datasets with the robot's self-memory (--episodes per
     lobby for training, --test-episodes held out), behaviour-clones one TFVT on both (cpu
-    preset, D 512), exports it as float16 files with its validation thresholds, scores it on
-    the test episodes and in the user study beside the reactive policy and the expert, and
-    writes OUT/pretrained.md. --install copies the files into the package (policies/weights/)
+    preset, D 512), exports it as float16 files with its validation thresholds, chooses the
+    thresholds it acts at on validation seeds (choose-threshold), scores it on the test
+    episodes and in the user study beside the reactive policy and the expert, and writes
+    OUT/pretrained.md. --install copies the files into the package (policies/weights/)
     and the report to docs/pretrained.md. Running it again reuses the finished steps.
     """
-    from policies.experiments.make_pretrained import make_pretrained
+    from policies.experiments.make_pretrained import make_pretrained, restudy
 
-    for name in ("episodes", "test_episodes", "epochs"):
+    for name in ("episodes", "test_episodes", "epochs", "acting_episodes"):
         if getattr(args, name) < 1:
             raise CliError(f"--{name.replace('_', '-')}: expected a positive integer, got "
                            f"{getattr(args, name)}")
@@ -576,12 +619,22 @@ def cmd_make_pretrained(args: argparse.Namespace) -> int:
         raise CliError(f"--online-episodes: expected an integer >= 0, got "
                        f"{args.online_episodes}")
     _check_lead_in_alone(args)
+    if args.restudy:
+        if args.train_only:
+            raise CliError("--restudy / --train-only: expected at most one (--restudy scores "
+                           "the installed model, --train-only trains a new one)")
+        restudy(args.out, online_episodes=args.online_episodes,
+                acting_episodes=args.acting_episodes, install=args.install,
+                progress=not args.no_progress, command=_command_line(args))
+        print(f"written: {Path(args.out) / 'pretrained.md'}"
+              + (" (installed: policies/weights/, docs/pretrained.md)" if args.install else ""))
+        return 0
     make_pretrained(args.out, episodes=args.episodes, test_episodes=args.test_episodes,
                     online_episodes=args.online_episodes, epochs=args.epochs, seed=args.seed,
                     install=args.install, progress=not args.no_progress,
                     command=_command_line(args), lead_in=args.lead_in, lr=args.lr,
                     lr_schedule=args.lr_schedule, train_only=args.train_only,
-                    near_negatives=args.near_negatives)
+                    near_negatives=args.near_negatives, acting_episodes=args.acting_episodes)
     if args.train_only:
         print(f"trained and exported: {Path(args.out) / 'export'} (nothing scored on a test seed)")
         return 0
@@ -827,7 +880,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=20, help="episodes per policy")
     p.add_argument("--seed", type=int, default=50_000, help="first episode seed (held out)")
     p.add_argument("--threshold", type=float, default=None,
-                   help="TFVT trigger threshold H (default: each run's own operating point)")
+                   help="TFVT trigger threshold H (default: each run's own: its acting "
+                        "threshold from choose-threshold, else its max-F1 point)")
     p.add_argument("--category-confidence", type=float, default=0.0, metavar="SHARE",
                    help="TFVT policies hold a trigger until one action category holds this "
                         "share of the action mass, in [0, 1] (default: 0, never hold: the "
@@ -838,6 +892,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1,
                    help="processes, one episode each at a time (the results do not depend on it)")
     _ray_arg(p, "one task per episode")
+
+    p = _command(sub, "choose-threshold", cmd_choose_threshold,
+                 "the threshold a BC robot acts at, chosen online on validation seeds")
+    p.add_argument("--policy", required=True,
+                   help="a train-bc run directory, pretrained (the shipped TFVT: its record in "
+                        "the package is rewritten) or an exported TFVT file (.pt)")
+    p.add_argument("--scenario", nargs="+", default=["a_lobby", "b_lobby"],
+                   help="lobbies (presets or scenario YAML paths), one choice each")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a scenario field, e.g. --set sensor.feature_dim=64 "
+                        "(repeatable)")
+    # Literal defaults keep --help free of torch; a test holds them to policies.eval.acting's.
+    p.add_argument("--candidates", nargs="+", type=float,
+                   default=[0.80, 0.85, 0.90, 0.93, 0.95, 0.97],
+                   metavar="H", help="thresholds to try besides the run's max-F1 point")
+    p.add_argument("--episodes", type=int, default=100, help="validation episodes per candidate")
+    p.add_argument("--seed", type=int, default=600_000,
+                   help="first validation seed (used by no test set or user study here)")
+    p.add_argument("--workers", type=int, default=2, help="processes running the episodes")
+    p.add_argument("--out", default=None,
+                   help="also write the tables to this markdown file (default: none)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the tables, record nothing (default: record)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     p = _command(sub, "table1", cmd_table1, "the paper's Table I, regenerated in simulation")
     p.add_argument("--scale", choices=("tiny", "small", "paper"), default="small",
@@ -888,6 +966,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--online-episodes", type=int, default=100,
                    help="user-study episodes per lobby and policy")
     p.add_argument("--epochs", type=int, default=12, help="BC epochs")
+    p.add_argument("--acting-episodes", type=int, default=100,
+                   help="validation episodes per candidate when the acting thresholds are "
+                        "chosen (choose-threshold --episodes)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training run")
     p.add_argument("--lead-in", type=_non_negative_float, default=0.0, metavar="SECONDS",
                    help="train how to greet on the steps this long before each expert greeting "
@@ -902,6 +983,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-only", action="store_true",
                    help="stop after the export, scoring nothing on test episodes or user-study "
                         "seeds (compare a recipe on validation seeds first; a rerun resumes)")
+    p.add_argument("--restudy", action="store_true",
+                   help="only choose the acting thresholds (where the record has none) and run "
+                        "the user study of the installed model again, keeping its weights, "
+                        "training and offline results (e.g. after the simulated responses "
+                        "changed; about 40 minutes)")
     p.add_argument("--install", action="store_true",
                    help="copy the files into policies/weights/ and the report to docs/")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

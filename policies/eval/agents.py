@@ -108,9 +108,10 @@ def run_threshold(run: str | os.PathLike[str], scenario: str | None = None) -> f
     """A run's own operating point in ``scenario``.
 
     A fine-tuning run acts at the threshold its PPO policy was trained at (its manifest's
-    ``trigger_threshold``); a BC (or DAgger) run at the max-F1 threshold on its validation
-    episodes of that lobby (:func:`policies.train.validation.operating_threshold`, cached beside
-    the checkpoint).
+    ``trigger_threshold``); a BC (or DAgger) run at its acting threshold in that lobby
+    (:func:`policies.train.validation.acting_threshold`): the one chosen online on validation
+    seeds (``lobby-sim choose-threshold``) where it has one, else the max-F1 threshold on its
+    validation episodes of that lobby, cached beside the checkpoint.
 
     Raises:
         RunError: when the run has no manifest, or (BC) its validation data cannot be found:
@@ -118,7 +119,7 @@ def run_threshold(run: str | os.PathLike[str], scenario: str | None = None) -> f
     """
     from policies.train.run_dir import check_complete
     from policies.train.run_manifest import RunError, read_manifest
-    from policies.train.validation import operating_threshold
+    from policies.train.validation import acting_threshold
 
     run = check_complete(resolve_run(run), option="--policy")  # an unfinished run says so
     manifest = read_manifest(run)
@@ -127,7 +128,7 @@ def run_threshold(run: str | os.PathLike[str], scenario: str | None = None) -> f
             raise RunError(f"{run / 'manifest.json'}: no 'trigger_threshold' (expected the "
                            "threshold the fine-tuned policy was trained at)")
         return float(manifest["trigger_threshold"])
-    return operating_threshold(run, scenario, manifest=manifest)
+    return acting_threshold(run, scenario, manifest=manifest)
 
 
 def _check_acts_on_tokens(run) -> None:

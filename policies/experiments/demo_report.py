@@ -156,8 +156,10 @@ def demo_report(table: dict[str, Any], rows: dict[str, dict[str, tuple]], online
         "![TFVT BC loss curve](loss_curve.png) ![precision-recall, A-lobby](pr_a_lobby.png)", "",
         f"## Simulated user study (A-lobby, {facts['episodes']} held-out episodes, seeds "
         f"{facts['seed']}-{facts['seed'] + facts['episodes'] - 1})", "",
-        "Every policy acts on the same seeded episodes; each TFVT at its validation threshold "
-        "for the A-lobby.", "", online_table, "", _reading(rows), "",
+        "Every policy acts on the same seeded episodes; each TFVT at its A-lobby threshold "
+        "chosen on validation seeds: the pretrained one at the threshold of highest episode "
+        "reward in the user study on validation seeds (`lobby-sim choose-threshold`), the "
+        "demo's own at its max-F1 point on its validation episodes.", "", online_table, "", _reading(rows), "",
         "![rates](online/online.png)", "",
         "## Recording", "",
         ("The pretrained TFVT" if facts["pretrained"] else "TFVT (trained by this demo)")

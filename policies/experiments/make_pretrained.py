@@ -5,8 +5,10 @@ TFVT behaviour-cloned on both (cpu preset, D 512, :data:`EPOCHS` epochs at a lea
 falling from :data:`LR` to 0 by a cosine, :data:`NEAR_NEGATIVES` near negatives per positive,
 :func:`policies.train.runs.train_run`'s defaults otherwise), exported as float16 files with
 thresholds chosen on its validation episodes (:func:`policies.train.pretrained.export_pretrained`),
-then scored offline on held-out test episodes of each lobby and in the simulated user study
-beside the reactive (wake-word) policy and the expert. ``--install`` copies the files into the
+given the thresholds the robot acts at, chosen online on validation seeds
+(:func:`policies.eval.acting.choose_acting_threshold`, about 30 minutes), then scored offline
+on held-out test episodes of each lobby and in the simulated user study beside the reactive
+(wake-word) policy and the expert. ``--install`` copies the files into the
 package (``policies/weights/``) and the report to ``docs/pretrained.md``.
 
 Layout of ``OUT``::
@@ -31,8 +33,10 @@ from pathlib import Path
 from typing import Any
 
 from envs.dataset import generate
+from envs.executors import make_executor
 from lobby_sim.atomic_write import save_json, save_text
 from policies.common.provenance import provenance
+from policies.eval.acting import CANDIDATES, choose_acting_threshold, record_choice
 from policies.eval.offline import evaluate_run, event_losses
 from policies.eval.online import evaluate_online, markdown_table
 from policies.experiments.reuse import check_dataset, check_run, check_study
@@ -44,6 +48,7 @@ from policies.train.pretrained import (
     pretrained_run,
 )
 from policies.train.runs import train_run
+from policies.train.validation import ACTING
 
 LOBBIES = ("a_lobby", "b_lobby")
 
@@ -54,7 +59,7 @@ demo's (0-170 000 and 90 000), so the demo's user study is held out from this mo
 
 EPISODES = 2560
 """Training episodes per lobby (a fifth of them validate): with :data:`EPOCHS` epochs and
-:data:`NEAR_NEGATIVES`, about 70 minutes on 2 idle cores in all. Chosen on validation seeds over
+:data:`NEAR_NEGATIVES`, about 100 minutes on 2 idle cores in all. Chosen on validation seeds over
 640 and 960 (docs/pretrained_notes.md, "How the recipe was chosen"); the learning curve had not
 levelled off at 320 (docs/learning_curve.md)."""
 
@@ -73,6 +78,10 @@ greeting (:func:`policies.train.runs.train_run`'s ``near_negatives``), beside th
 ``negatives_per_positive`` random ones. Chosen on validation over none (docs/pretrained_notes.md,
 "Near negatives"): event F1 (busy) on the validation episodes 0.741 -> 0.773 (A), 0.651 -> 0.685
 (B), user-study success on validation seeds 63% -> 65% (A), 55% -> 62% (B)."""
+
+ACTING_EPISODES = 100
+"""Validation episodes per candidate threshold when the acting thresholds are chosen
+(:func:`policies.eval.acting.choose_acting_threshold`; about 15 minutes per lobby)."""
 
 LR = 6e-4
 """Adam's peak learning rate of the shipped recipe (Table I ``small``'s, chosen there on
@@ -98,7 +107,9 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
                     seed: int = 0, install: bool = False, progress: bool = True,
                     command: str = "", lead_in: float = LEAD_IN, lr: float = LR,
                     lr_schedule: str = LR_SCHEDULE, train_only: bool = False,
-                    near_negatives: float = NEAR_NEGATIVES) -> dict[str, Any]:
+                    near_negatives: float = NEAR_NEGATIVES,
+                    acting_episodes: int = ACTING_EPISODES,
+                    acting_candidates: tuple[float, ...] = CANDIDATES) -> dict[str, Any]:
     """Make the pretrained TFVT in ``out`` (see the module docstring); returns its record.
 
     ``lr`` and ``lr_schedule`` are the behaviour-cloning run's Adam (peak) learning rate and
@@ -106,7 +117,9 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
     :func:`policies.train.runs.train_run`'s. ``train_only``: stop after the export,
     before anything is scored on a test episode or user-study seed (the test episodes are
     generated, unread), so that a candidate recipe can be compared with the shipped one on
-    validation seeds first; a later call without it resumes from there.
+    validation seeds first; a later call without it resumes from there. ``acting_episodes``
+    and ``acting_candidates``: the validation episodes per candidate and the candidates of the
+    acting thresholds' choice (:func:`policies.eval.acting.choose_acting_threshold`).
     """
     out = Path(out)
     # A rerun reuses finished datasets and the run: refuse ones made with other settings.
@@ -142,14 +155,53 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
     pt = export / f"{WEIGHTS_NAME}.pt"
     if not pt.is_file() or pt.stat().st_mtime < (run / "best.pt").stat().st_mtime:
         export_pretrained(run, export)
-    shipped = pretrained_run(pt)  # the exported (float16) model as a run: what users get
     if train_only:
         return pretrained_record(pt)
+    t = time.perf_counter()
+    _choose_acting(pt, acting_episodes, acting_candidates, progress)
+    stamps["acting thresholds"] = time.perf_counter() - t
+    shipped = pretrained_run(pt)  # the exported (float16) model as a run: what users get
     t = time.perf_counter()
     offline = {lob: _offline_row(evaluate_run(shipped, data[lob]["test"], write=False,
                                               progress=progress)) for lob in LOBBIES}
     stamps["evaluate offline"] = time.perf_counter() - t
     t = time.perf_counter()
+    online, tables = _user_study(out, shipped, online_episodes, progress, command)
+    stamps["user study"] = time.perf_counter() - t
+    results = {"offline": offline, "online": online,
+               "seeds": {lob: {"test": [SEEDS[lob]["test"], SEEDS[lob]["test"] + test_episodes
+                                        - 1],
+                               "online": [SEEDS[lob]["online"],
+                                          SEEDS[lob]["online"] + online_episodes - 1]}
+                         for lob in LOBBIES},
+               "made_by": command,
+               "wall_seconds": time.perf_counter() - t0, "stage_seconds": stamps,
+               # What the whole job took, over the calls that made it (a rerun resumes):
+               "generate_seconds": sum(json.loads((d / "manifest.json").read_text())[
+                   "generation"]["wall_seconds"] for lob in LOBBIES for d in data[lob].values())}
+    record = {**pretrained_record(pt), "results": results}  # the weights file stays as it is
+    _write(out, pt, record, tables, command, install)
+    save_json(out / "manifest.json", provenance(
+        "make-pretrained", command, episodes=episodes, test_episodes=test_episodes,
+        online_episodes=online_episodes, epochs=epochs, seed=seed, lead_in=lead_in, lr=lr,
+        lr_schedule=lr_schedule, near_negatives=near_negatives, seeds=SEEDS,
+        installed=install, wall_seconds=time.perf_counter() - t0, stage_seconds=stamps))
+    return pretrained_record(pt)
+
+
+def _choose_acting(pt: Path, episodes: int, candidates: tuple[float, ...], progress: bool
+                   ) -> None:
+    """Choose and record each lobby's acting threshold the record of ``pt`` lacks."""
+    for lob in LOBBIES:  # on validation seeds; kept in the record (a rerun resumes here)
+        if f"{ACTING}{lob}" not in pretrained_record(pt)["thresholds"]:
+            with make_executor(2, None) as executor:
+                record_choice(str(pt), choose_acting_threshold(
+                    str(pt), lob, candidates, episodes, executor=executor, progress=progress))
+
+
+def _user_study(out: Path, shipped: Path, episodes: int, progress: bool, command: str
+                ) -> tuple[dict[str, Any], dict[str, str]]:
+    """The user study of ``shipped`` beside reactive and expert per lobby: results, tables."""
     online: dict[str, Any] = {}
     tables: dict[str, str] = {}
     for lob in LOBBIES:
@@ -159,24 +211,17 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
             tables[lob] = markdown_table(results)
         else:
             results, tables[lob] = evaluate_online(
-                [str(shipped), "reactive", "expert"], lob, online_episodes,
-                SEEDS[lob]["online"], out_dir=study, progress=progress, command=command,
-                workers=2)
+                [str(shipped), "reactive", "expert"], lob, episodes, SEEDS[lob]["online"],
+                out_dir=study, progress=progress, command=command, workers=2)
         online[lob] = {("TFVT (pretrained)" if k == shipped.name else k): v
                        for k, v in results.items()}
         tables[lob] = tables[lob].replace(f"| {shipped.name} |", "| TFVT (pretrained) |")
-    stamps["user study"] = time.perf_counter() - t
-    results = {"offline": offline, "online": online,
-               "seeds": {lob: {"test": [SEEDS[lob]["test"], SEEDS[lob]["test"] + test_episodes
-                                        - 1],
-                               "online": [SEEDS[lob]["online"],
-                                          SEEDS[lob]["online"] + online_episodes - 1]}
-                         for lob in LOBBIES},
-               "wall_seconds": time.perf_counter() - t0, "stage_seconds": stamps,
-               # What the whole job took, over the calls that made it (a rerun resumes):
-               "generate_seconds": sum(json.loads((d / "manifest.json").read_text())[
-                   "generation"]["wall_seconds"] for lob in LOBBIES for d in data[lob].values())}
-    record = {**pretrained_record(pt), "results": results}  # the weights file stays as it is
+    return online, tables
+
+
+def _write(out: Path, pt: Path, record: dict[str, Any], tables: dict[str, str], command: str,
+           install: bool) -> None:
+    """The record beside ``pt`` and OUT/pretrained.md; with ``install``, into the package."""
     save_json(pt.with_suffix(".json"), record)
     save_text(out / "pretrained.md", report(record, tables, command))
     if install:
@@ -186,12 +231,61 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
         docs = WEIGHTS_DIR.parents[1] / "docs"
         if docs.is_dir():
             shutil.copyfile(out / "pretrained.md", docs / "pretrained.md")
+
+
+def restudy(out: str | os.PathLike[str], online_episodes: int = 100,
+            acting_episodes: int = ACTING_EPISODES,
+            acting_candidates: tuple[float, ...] = CANDIDATES, install: bool = False,
+            progress: bool = True, command: str = "") -> dict[str, Any]:
+    """The installed model's acting thresholds and user study made again; the rest kept.
+
+    For when what the robot does changed (the simulated responses, the acting rule) but its
+    weights did not: copies the installed files (``policies/weights/``) to ``OUT/export``,
+    chooses the acting thresholds on validation seeds where the record has none, runs the
+    user study on the recipe's held-out seeds into ``OUT/online_<lobby>`` and writes the
+    record's online results and ``OUT/pretrained.md`` (training and offline results as
+    recorded: they do not depend on the acting threshold). ``install`` copies them back.
+    Resumable like :func:`make_pretrained`.
+
+    Raises:
+        ValueError: the installed record holds no results to keep (not made by
+            make-pretrained), or ``OUT`` holds a user study of other episodes or seeds.
+    """
+    out = Path(out)
+    for lob in LOBBIES:
+        check_study(out, out / f"online_{lob}", online_episodes, SEEDS[lob]["online"])
+    installed = WEIGHTS_DIR / f"{WEIGHTS_NAME}.json"
+    if "results" not in pretrained_record(installed.with_suffix(".pt")):
+        raise ValueError(f"{installed}: no results to keep (expected a record made by "
+                         "make-pretrained)")
+    export = out / "export"
+    pt = export / f"{WEIGHTS_NAME}.pt"
+    if not pt.is_file():  # the .json last: a copy interrupted in between is made again
+        export.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(installed.with_suffix(".pt"), pt)
+        shutil.copyfile(installed, pt.with_suffix(".json"))
+    t0 = time.perf_counter()
+    stamps: dict[str, float] = {}
+    _choose_acting(pt, acting_episodes, acting_candidates, progress)
+    stamps["acting thresholds"] = time.perf_counter() - t0
+    t = time.perf_counter()
+    online, tables = _user_study(out, pretrained_run(pt), online_episodes, progress, command)
+    stamps["user study"] = time.perf_counter() - t
+    record = pretrained_record(pt)
+    res = record["results"]
+    res["online"] = online
+    for lob in LOBBIES:
+        res["seeds"][lob]["online"] = [SEEDS[lob]["online"],
+                                       SEEDS[lob]["online"] + online_episodes - 1]
+    res["stage_seconds"] = {**res.get("stage_seconds", {}), **stamps}
+    res.setdefault("made_by", None)  # records from before it was kept do not say
+    res["restudied_by"] = command
+    _write(out, pt, record, tables, command, install)
     save_json(out / "manifest.json", provenance(
-        "make-pretrained", command, episodes=episodes, test_episodes=test_episodes,
-        online_episodes=online_episodes, epochs=epochs, seed=seed, lead_in=lead_in, lr=lr,
-        lr_schedule=lr_schedule, near_negatives=near_negatives, seeds=SEEDS,
-        installed=install, wall_seconds=time.perf_counter() - t0, stage_seconds=stamps))
-    return pretrained_record(pt)
+        "make-pretrained --restudy", command, online_episodes=online_episodes,
+        acting_episodes=acting_episodes, seeds=SEEDS, installed=install,
+        wall_seconds=time.perf_counter() - t0, stage_seconds=stamps))
+    return record
 
 
 def _f(x: Any) -> str:
@@ -212,20 +306,39 @@ def _lr_text(bc_config: dict[str, Any]) -> str:
     return f"at {bc_config['lr']:.0e}"
 
 
+def _acting_text(record: dict[str, Any]) -> str:
+    """The acting thresholds in words ("" for a record without them)."""
+    chosen = {lob: record["acting_choice"][f"{ACTING}{lob}"] for lob in LOBBIES
+              if f"{ACTING}{lob}" in record.get("acting_choice", {})}
+    if len(chosen) < len(LOBBIES):
+        return ""
+    seeds = chosen[LOBBIES[0]]["seeds"]
+    return (" The robot acts (the user study below) at the threshold of highest "
+            f"{chosen[LOBBIES[0]]['criterion']} among "
+            + ", ".join(f"{r['threshold']:.2f}" for r in chosen[LOBBIES[0]]["candidates"])
+            + f" on validation seeds {seeds[0]}-{seeds[1]} (`lobby-sim choose-threshold`): "
+            + ", ".join(f"{lob} {record['thresholds'][ACTING + lob]:.3f}" for lob in LOBBIES)
+            + "; the offline metrics keep the max-F1 point.")
+
+
 def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
     """docs/pretrained.md: what the shipped model is, how it was made, how well it does."""
     tr = record["training"]
     res = record["results"]
     n_train = {s["scenario"]: len(s["train_seeds"]) for s in tr["splits"]}
     n_val = {s["scenario"]: len(s["val_seeds"]) for s in tr["splits"]}
+    restudied = "restudied_by" in res  # made_by: the call that scored it first
+    made_by = res.get("made_by") if restudied else command
     lines = [
         "# The pretrained TFVT (`policies/weights/tfvt_cpu_v1.pt`)", "",
-        f"Made by `{command or 'lobby-sim make-pretrained'}` ({tr['created']}, lobby-sim "
+        f"Made by `{made_by or 'lobby-sim make-pretrained'}` ({tr['created']}, lobby-sim "
         f"{tr['lobby_sim_version']}, torch {tr['torch_version']}) on this machine's 2 CPU "
-        "cores" + _resumed_text(tr.get("command"), command)
+        "cores" + _resumed_text(tr.get("command"), made_by)
         + f": generating the data {res['generate_seconds'] / 60:.0f}"
-        f" min, training {tr['wall_seconds'] / 60:.0f} min, then the scoring below (a few "
-        "minutes). `make pretrained` re-makes it from nothing with the same seeds.", "",
+        f" min, training {tr['wall_seconds'] / 60:.0f} min, then the scoring below."
+        + (f" Its acting thresholds and user study were made again by `{res['restudied_by']}`"
+           " (the weights and the offline results as they were)." if restudied else "")
+        + " `make pretrained` re-makes it from nothing with the same seeds.", "",
         f"- **Model**: TFVT, cpu preset (d {record['model_config']['d_model']}, "
         f"{record['model_config']['n_blocks']} blocks), D 512 appearance features, N = "
         f"{tr['history']} frames, the robot's self-memory in each token (`LobbyGreeting-v1`); "
@@ -248,7 +361,8 @@ def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
         f"epoch {tr['best_epoch']} by validation trigger AP ({tr['best_val_trigger_ap']:.3f}).",
         "- **Operating point**: the trigger threshold H of each lobby is the max-F1 threshold on "
         "that lobby's validation episodes, chosen for the float16 model: "
-        + ", ".join(f"{lob} {record['thresholds'][lob]:.3f}" for lob in LOBBIES) + ".", "",
+        + ", ".join(f"{lob} {record['thresholds'][lob]:.3f}" for lob in LOBBIES) + "."
+        + _acting_text(record), "",
         "## Offline (held-out test episodes)", "",
         "Per-step trigger-only and actor-only precision / recall / AP / AR / F1 as in Table I "
         "(:mod:`policies.common.metrics`), at the validation threshold; event F1 counts one "

@@ -46,7 +46,7 @@ from policies.train.run_dir import (
     release_run_folder,
 )
 from policies.train.run_manifest import RunError, library_record, read_manifest, run_library
-from policies.train.validation import operating_threshold
+from policies.train.validation import acting_threshold
 
 
 def _latest_checkpoint(folder: Path) -> Path | None:
@@ -233,9 +233,10 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
         raise RunError(f"{bc_run / 'manifest.json'}: kind {bc_manifest.get('kind')!r}, expected "
                        "'bc' (a train-bc or dagger run)")
     library = run_library(bc_run, bc_manifest)
-    # The BC run's operating point in this lobby; a run without validation data is an error
-    # here, not 0.5 (the policy would act at a threshold nobody chose).
-    threshold = operating_threshold(bc_run, scenario, manifest=bc_manifest)
+    # The threshold the BC robot acts at in this lobby (chosen online on validation seeds,
+    # else its max-F1 point); a run without validation data is an error here, not 0.5 (the
+    # policy would act at a threshold nobody chose).
+    threshold = acting_threshold(bc_run, scenario, manifest=bc_manifest)
     kl_anchor = KLAnchor(kl_coef, out / "bc_init.pt", kl_target,  # validates before the claim
                          state=out / KL_STATE_FILE, min_coef=kl_coef_min)
     check_run_folder(out, resume=resume, overwrite=overwrite)

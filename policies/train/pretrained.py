@@ -169,6 +169,25 @@ def export_pretrained(run: str | os.PathLike[str], dest: str | os.PathLike[str],
     return pt
 
 
+def record_pretrained_acting(path: str | os.PathLike[str] | None, scenario: str | None,
+                             threshold: float, choice: dict[str, Any]) -> Path:
+    """Keep an acting threshold in a pretrained model's record (the shipped one for None).
+
+    The key is ``acting:<scenario>`` beside the max-F1 ones, ``choice`` says how it was chosen
+    (:func:`policies.eval.acting.choose_acting_threshold`); the weights are untouched. Returns
+    the record's path.
+    """
+    from policies.train.validation import ACTING
+
+    p = weights_path(path).with_suffix(".json")
+    record = json.loads(p.read_text())
+    key = f"{ACTING}{scenario or '*'}"
+    record["thresholds"][key] = float(threshold)
+    record.setdefault("acting_choice", {})[key] = choice
+    save_json(p, record)
+    return p
+
+
 def cache_root() -> Path:
     """Where :func:`resolve_run` keeps run directories of pretrained models.
 
@@ -189,11 +208,16 @@ def pretrained_run(path: str | os.PathLike[str] | None = None) -> Path:
     validation data is needed. Made in a temporary folder and renamed, so processes that
     make it at once do not see a half-made one.
     """
-    from policies.train.validation import CACHE_FORMAT
+    from policies.train.validation import ACTING, CACHE_FORMAT
 
     p = weights_path(path)
     record = pretrained_record(p)
+    # Named by the weights and the thresholds: a record given acting thresholds later
+    # (`lobby-sim choose-threshold`) gets a fresh folder, not the stale one.
     digest = hashlib.sha256(p.read_bytes()).hexdigest()[:16]
+    chosen = {k: v for k, v in record["thresholds"].items() if k.startswith(ACTING)}
+    if chosen:
+        digest += "-" + hashlib.sha256(json.dumps(chosen, sort_keys=True).encode()).hexdigest()[:8]
     final = cache_root() / f"{record['name']}-{digest}"
     if (final / "manifest.json").is_file():
         return final
@@ -204,7 +228,8 @@ def pretrained_run(path: str | os.PathLike[str] | None = None) -> Path:
         model.save_checkpoint(tmp / "best.pt")
         save_json(tmp / "val_threshold.json", {
             "format": CACHE_FORMAT, "best_mtime": (tmp / "best.pt").stat().st_mtime,
-            "thresholds": record["thresholds"]})
+            "thresholds": record["thresholds"],
+            "acting_choice": record.get("acting_choice", {})})
         save_json(tmp / "manifest.json", {
             "kind": "bc", "pretrained": str(p), "command": record["training"].get("command"),
             "action_library": record["action_library"], "model_config": record["model_config"],

@@ -252,22 +252,59 @@ def operating_threshold(run: str | os.PathLike[str], scenario: str | None = None
         RunError: as :func:`validation_threshold` (there is no default threshold).
     """
     run = Path(run)
-    cache = run / "val_threshold.json"
-    best_mtime = (run / "best.pt").stat().st_mtime
-    cached = json.loads(cache.read_text()) if cache.is_file() else {}
-    if cached.get("best_mtime") != best_mtime or cached.get("format") != CACHE_FORMAT:
-        cached = {"format": CACHE_FORMAT, "best_mtime": best_mtime, "thresholds": {}}
+    cached = _threshold_cache(run)
     key = scenario or "*"
     if score != "trigger":  # the trigger's keys stay as they were (older caches remain valid)
         key = f"{score}:{key}"
-    thresholds = cached.setdefault("thresholds", {})
+    thresholds = cached["thresholds"]
     if key in thresholds:
         return float(thresholds[key])
     if model is None:
         model = TFVT.from_checkpoint(run / "best.pt").eval()
     thresholds[key] = validation_threshold(model, run, scenario, manifest, score)
-    save_json(cache, cached)
+    save_json(run / "val_threshold.json", cached)
     return thresholds[key]
+
+
+ACTING = "acting:"
+"""Prefix of the keys of acting thresholds in a threshold cache or pretrained record."""
+
+
+def _threshold_cache(run: Path) -> dict[str, Any]:
+    """``run``'s ``val_threshold.json`` (empty when absent or made for another ``best.pt``)."""
+    cache = run / "val_threshold.json"
+    best_mtime = (run / "best.pt").stat().st_mtime
+    cached = json.loads(cache.read_text()) if cache.is_file() else {}
+    if cached.get("best_mtime") != best_mtime or cached.get("format") != CACHE_FORMAT:
+        cached = {"format": CACHE_FORMAT, "best_mtime": best_mtime, "thresholds": {}}
+    cached.setdefault("thresholds", {})
+    return cached
+
+
+def acting_threshold(run: str | os.PathLike[str], scenario: str | None = None,
+                     manifest: dict[str, Any] | None = None) -> float:
+    """The threshold H at which a BC run's robot acts in ``scenario``.
+
+    The one chosen online on validation seeds (:func:`policies.eval.acting.choose_acting_threshold`,
+    kept as ``acting:<scenario>`` in the run's threshold cache) where the run has one, else
+    its max-F1 operating point (:func:`operating_threshold`). Offline metrics (Table I) always
+    use the max-F1 point: per-step F1 is what it maximises.
+    """
+    recorded = _threshold_cache(Path(run))["thresholds"].get(f"{ACTING}{scenario or '*'}")
+    if recorded is not None:
+        return float(recorded)
+    return operating_threshold(run, scenario, manifest=manifest)
+
+
+def record_acting_threshold(run: str | os.PathLike[str], scenario: str | None, threshold: float,
+                            choice: dict[str, Any]) -> None:
+    """Keep an acting threshold in ``run``'s threshold cache (with how it was chosen)."""
+    run = Path(run)
+    cached = _threshold_cache(run)
+    key = f"{ACTING}{scenario or '*'}"
+    cached["thresholds"][key] = float(threshold)
+    cached.setdefault("acting_choice", {})[key] = choice
+    save_json(run / "val_threshold.json", cached)
 
 
 def step_rows(scores: dict[str, np.ndarray], pairs: np.ndarray) -> np.ndarray:

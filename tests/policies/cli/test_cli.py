@@ -115,8 +115,9 @@ def test_make_pretrained_defaults_to_the_recipe_and_refuses_nan(capsys):
 
     args = build_parser().parse_args(["make-pretrained"])
     assert (args.episodes, args.epochs, args.lead_in, args.lr, args.lr_schedule,
-            args.near_negatives) == (recipe.EPISODES, recipe.EPOCHS, recipe.LEAD_IN, recipe.LR,
-                                     recipe.LR_SCHEDULE, recipe.NEAR_NEGATIVES)
+            args.near_negatives, args.acting_episodes) == (
+        recipe.EPISODES, recipe.EPOCHS, recipe.LEAD_IN, recipe.LR, recipe.LR_SCHEDULE,
+        recipe.NEAR_NEGATIVES, recipe.ACTING_EPISODES)
     with pytest.raises(SystemExit):
         build_parser().parse_args(["make-pretrained", "--lead-in", "nan"])
     assert "argument --lead-in: expected a finite number >= 0" in capsys.readouterr().err

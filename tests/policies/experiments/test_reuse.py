@@ -93,6 +93,18 @@ def test_make_pretrained_train_only_stops_before_any_test_seed_and_keeps_the_rec
                                          "0.0003"):
         make_pretrained(out, episodes=3, test_episodes=1, epochs=1, progress=False, lr=3e-4,
                         lr_schedule="cosine")
+    # Resumed without train_only: the thresholds the robot acts at are chosen on validation
+    # seeds before any test seed, kept in the record and said in the report.
+    record = make_pretrained(out, episodes=3, test_episodes=1, online_episodes=1, epochs=1,
+                             progress=False, lr=6e-4, lr_schedule="cosine", acting_episodes=1,
+                             acting_candidates=(0.5,))
+    for lob in ("a_lobby", "b_lobby"):
+        choice = record["acting_choice"][f"acting:{lob}"]
+        assert choice["seeds"] == [600_000, 600_000]
+        assert record["thresholds"][f"acting:{lob}"] in [r["threshold"]
+                                                         for r in choice["candidates"]]
+    assert "The robot acts (the user study below) at the threshold of highest mean episode " \
+           "reward" in (out / "pretrained.md").read_text()
 
 
 def test_the_reports_say_where_the_event_level_loses_greetings():
@@ -103,3 +115,43 @@ def test_the_reports_say_where_the_event_level_loses_greetings():
         "40 of 150 expert greetings missed, 12 of them while the robot was busy with an "
         "earlier action; 30 of 140 greetings false, 9 of them 0.5-3 s early")
     assert event_losses({"tp": 1, "n_pred": 1, "n_expert": 1}) == ""  # older record
+
+
+def test_restudy_makes_the_installed_models_user_study_again_and_keeps_the_rest(tmp_path,
+                                                                                 monkeypatch):
+    import json
+    import shutil
+
+    from policies.experiments import make_pretrained as recipe
+    from policies.train.pretrained import WEIGHTS_DIR, WEIGHTS_NAME
+
+    monkeypatch.setenv("LOBBY_SIM_CACHE", str(tmp_path / "cache"))
+    weights = tmp_path / "pkg" / "weights"  # a copy of the shipped files as "the installed"
+    weights.mkdir(parents=True)
+    (tmp_path / "docs").mkdir()
+    for suffix in (".pt", ".json"):
+        shutil.copyfile(WEIGHTS_DIR / f"{WEIGHTS_NAME}{suffix}", weights / f"{WEIGHTS_NAME}"
+                        f"{suffix}")
+    record = json.loads((weights / f"{WEIGHTS_NAME}.json").read_text())
+    for lob in recipe.LOBBIES:  # as a record made before the acting thresholds existed
+        record["thresholds"].pop(f"acting:{lob}", None)
+    record.pop("acting_choice", None)
+    (weights / f"{WEIGHTS_NAME}.json").write_text(json.dumps(record))
+    monkeypatch.setattr(recipe, "WEIGHTS_DIR", weights)
+    out = tmp_path / "out"
+    new = recipe.restudy(out, online_episodes=1, acting_episodes=1, acting_candidates=(0.9,),
+                         install=True, progress=False, command="lobby-sim make-pretrained "
+                                                               "--restudy")
+    installed = json.loads((weights / f"{WEIGHTS_NAME}.json").read_text())
+    assert installed == json.loads(json.dumps(new))  # (tuples in memory, lists in JSON)
+    assert new["results"]["offline"] == record["results"]["offline"]  # kept as recorded
+    assert new["results"]["seeds"]["a_lobby"]["online"] == [270_000, 270_000]
+    assert new["results"]["online"]["a_lobby"]["TFVT (pretrained)"]["episodes"][0] == 1
+    for lob in recipe.LOBBIES:
+        assert f"acting:{lob}" in new["thresholds"]
+    # The weights are the same file; the report says what was made again, and by what.
+    assert (weights / f"{WEIGHTS_NAME}.pt").read_bytes() == (
+        WEIGHTS_DIR / f"{WEIGHTS_NAME}.pt").read_bytes()
+    text = (tmp_path / "docs" / "pretrained.md").read_text()
+    assert "user study were made again by `lobby-sim make-pretrained --restudy`" in text
+    assert "The robot acts (the user study below) at the threshold" in text
