@@ -29,7 +29,7 @@ picture: $(STAMP)
 	save_lobby_picture('docs/lobby.png')"
 
 # Re-make the shipped pretrained TFVT (policies/weights/, docs/pretrained.md) from nothing,
-# seeded: about 70 minutes on 2 CPU cores.
+# seeded: about 100 minutes on 2 CPU cores.
 pretrained: $(STAMP)
 	PYTHONHASHSEED=0 $(VENV)/bin/lobby-sim make-pretrained --out pretrained_out --install
 

@@ -599,7 +599,7 @@ def cmd_visualize(args: argparse.Namespace) -> int:
 
 
 def cmd_make_pretrained(args: argparse.Namespace) -> int:
-    """Re-make the shipped pretrained TFVT from nothing, seeded (about 70 minutes on 2 cores).
+    """Re-make the shipped pretrained TFVT from nothing, seeded (about 100 minutes on 2 cores).
 
     Generates A- and B-lobby expert datasets with the robot's self-memory (--episodes per
     lobby for training, --test-episodes held out), behaviour-clones one TFVT on both (cpu
@@ -958,7 +958,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
     p = _command(sub, "make-pretrained", cmd_make_pretrained,
-                 "re-make the shipped pretrained TFVT from nothing (about 70 minutes)")
+                 "re-make the shipped pretrained TFVT from nothing (about 100 minutes)")
     p.add_argument("--out", default="pretrained_out", help="output directory (a rerun resumes)")
     p.add_argument("--episodes", type=int, default=2560,
                    help="training episodes per lobby (a fifth of them validate)")
