@@ -144,7 +144,8 @@ def test_finetune_starts_from_the_shipped_model(tmp_path):
     m = finetune(PRETRAINED, "a_lobby", 32, 1, tmp_path / "ft", n_steps=32, batch_size=32,
                  n_epochs=1, checkpoint_every=32, progress=False)
     assert m["steps"] == 32
-    assert m["trigger_threshold"] == pretrained_record()["thresholds"]["a_lobby"]
+    # PPO starts from the robot as it acts: at the acting threshold chosen for it online.
+    assert m["trigger_threshold"] == pretrained_record()["thresholds"]["acting:a_lobby"]
     assert (tmp_path / "ft" / "tfvt_finetuned.pt").is_file()
 
 
