@@ -427,6 +427,9 @@ def evaluate_online(policies: list[str], scenario: str, episodes: int, seed: int
             policies=[{"name": name, "run": None if name in BUILTIN else
                        str(resolve_run(name).resolve())} for name in policies],
             threshold=threshold if threshold is not None else "each run's own",
+            # What each TFVT acted at (its acting threshold, else its max-F1 point).
+            thresholds={name: _resolved_threshold(name, scenario, overrides, threshold)
+                        for name in policies if name not in BUILTIN},
             category_confidence=category_confidence,
             outputs=["online.md", "online.json", "online.png"]))
     return results, table

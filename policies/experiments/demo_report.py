@@ -159,7 +159,8 @@ def demo_report(table: dict[str, Any], rows: dict[str, dict[str, tuple]], online
         "Every policy acts on the same seeded episodes; each TFVT at its A-lobby threshold "
         "chosen on validation seeds: the pretrained one at the threshold of highest episode "
         "reward in the user study on validation seeds (`lobby-sim choose-threshold`), the "
-        "demo's own at its max-F1 point on its validation episodes.", "", online_table, "", _reading(rows), "",
+        "demo's own at its max-F1 point on its validation episodes.", "", online_table, "",
+        _reading(rows), "",
         "![rates](online/online.png)", "",
         "## Recording", "",
         ("The pretrained TFVT" if facts["pretrained"] else "TFVT (trained by this demo)")

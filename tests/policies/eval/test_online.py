@@ -170,6 +170,11 @@ def test_evaluate_online_over_two_processes_equals_one(tiny_bc_run, tmp_path):
     assert one == two and [e["seed"] for e in two["episodes"]["random"]] == [900, 901, 902]
     # The policies acted differently, so the equality is not two copies of one episode.
     assert two["episodes"]["random"] != two["episodes"][str(tiny_bc_run)]
+    # The manifest says what the run acted at: its own threshold in that lobby.
+    from policies.eval.agents import run_threshold
+
+    manifest = json.loads((tmp_path / "one" / "manifest.json").read_text())
+    assert manifest["thresholds"] == {str(tiny_bc_run): run_threshold(tiny_bc_run, "a_lobby")}
 
 
 def test_checkpoint_stamp_changes_when_a_run_or_an_exported_file_is_rewritten(tmp_path):
