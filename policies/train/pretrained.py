@@ -177,13 +177,11 @@ def record_pretrained_acting(path: str | os.PathLike[str] | None, scenario: str 
     (:func:`policies.eval.acting.choose_acting_threshold`); the weights are untouched. Returns
     the record's path.
     """
-    from policies.train.validation import ACTING
+    from policies.train.validation import put_acting
 
     p = weights_path(path).with_suffix(".json")
     record = json.loads(p.read_text())
-    key = f"{ACTING}{scenario or '*'}"
-    record["thresholds"][key] = float(threshold)
-    record.setdefault("acting_choice", {})[key] = choice
+    put_acting(record, scenario, threshold, choice)
     save_json(p, record)
     return p
 

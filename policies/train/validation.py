@@ -296,14 +296,24 @@ def acting_threshold(run: str | os.PathLike[str], scenario: str | None = None,
     return operating_threshold(run, scenario, manifest=manifest)
 
 
+def put_acting(store: dict[str, Any], scenario: str | None, threshold: float,
+               choice: dict[str, Any]) -> None:
+    """Set an acting threshold in ``store`` (a threshold cache or a pretrained record).
+
+    ``store["thresholds"]["acting:<scenario>"]`` is the threshold and
+    ``store["acting_choice"]`` keeps how it was chosen under the same key.
+    """
+    key = f"{ACTING}{scenario or '*'}"
+    store["thresholds"][key] = float(threshold)
+    store.setdefault("acting_choice", {})[key] = choice
+
+
 def record_acting_threshold(run: str | os.PathLike[str], scenario: str | None, threshold: float,
                             choice: dict[str, Any]) -> None:
     """Keep an acting threshold in ``run``'s threshold cache (with how it was chosen)."""
     run = Path(run)
     cached = _threshold_cache(run)
-    key = f"{ACTING}{scenario or '*'}"
-    cached["thresholds"][key] = float(threshold)
-    cached.setdefault("acting_choice", {})[key] = choice
+    put_acting(cached, scenario, threshold, choice)
     save_json(run / "val_threshold.json", cached)
 
 
