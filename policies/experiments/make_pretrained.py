@@ -312,11 +312,13 @@ def _acting_text(record: dict[str, Any]) -> str:
               if f"{ACTING}{lob}" in record.get("acting_choice", {})}
     if len(chosen) < len(LOBBIES):
         return ""
-    seeds = chosen[LOBBIES[0]]["seeds"]
+    first = chosen[LOBBIES[0]]
+    seeds, max_f1 = first["seeds"], round(first["max_f1_threshold"], 4)
+    candidates = [r["threshold"] for r in first["candidates"] if r["threshold"] != max_f1]
     return (" The robot acts (the user study below) at the threshold of highest "
-            f"{chosen[LOBBIES[0]]['criterion']} among "
-            + ", ".join(f"{r['threshold']:.2f}" for r in chosen[LOBBIES[0]]["candidates"])
-            + f" on validation seeds {seeds[0]}-{seeds[1]} (`lobby-sim choose-threshold`): "
+            f"{first['criterion']} among " + ", ".join(f"{h:.2f}" for h in candidates)
+            + " and the lobby's max-F1 point, on validation seeds "
+            f"{seeds[0]}-{seeds[1]} (`lobby-sim choose-threshold`): "
             + ", ".join(f"{lob} {record['thresholds'][ACTING + lob]:.3f}" for lob in LOBBIES)
             + "; the offline metrics keep the max-F1 point.")
 
