@@ -192,11 +192,16 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
 def _choose_acting(pt: Path, episodes: int, candidates: tuple[float, ...], progress: bool
                    ) -> None:
     """Choose and record each lobby's acting threshold the record of ``pt`` lacks."""
-    for lob in LOBBIES:  # on validation seeds; kept in the record (a rerun resumes here)
-        if f"{ACTING}{lob}" not in pretrained_record(pt)["thresholds"]:
-            with make_executor(2, None) as executor:
-                record_choice(str(pt), choose_acting_threshold(
-                    str(pt), lob, candidates, episodes, executor=executor, progress=progress))
+    # On validation seeds; kept in the record (a rerun resumes here). One pool of worker
+    # processes for every lobby still to choose, none when all are chosen.
+    chosen = pretrained_record(pt)["thresholds"]
+    missing = [lob for lob in LOBBIES if f"{ACTING}{lob}" not in chosen]
+    if not missing:
+        return
+    with make_executor(2, None) as executor:
+        for lob in missing:
+            record_choice(str(pt), choose_acting_threshold(
+                str(pt), lob, candidates, episodes, executor=executor, progress=progress))
 
 
 def _user_study(out: Path, shipped: Path, episodes: int, progress: bool, command: str
