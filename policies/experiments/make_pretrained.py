@@ -48,7 +48,7 @@ from policies.train.pretrained import (
     pretrained_run,
 )
 from policies.train.runs import train_run
-from policies.train.validation import ACTING
+from policies.train.validation import ACTING, acting_threshold
 
 LOBBIES = ("a_lobby", "b_lobby")
 
@@ -211,7 +211,7 @@ def _user_study(out: Path, shipped: Path, episodes: int, progress: bool, command
     tables: dict[str, str] = {}
     for lob in LOBBIES:
         study = out / f"online_{lob}"
-        if (study / "manifest.json").is_file():  # a finished study (its manifest comes last)
+        if _finished_study(study, shipped, lob):
             results = json.loads((study / "online.json").read_text())["summary"]
             tables[lob] = markdown_table(results)
         else:
@@ -222,6 +222,25 @@ def _user_study(out: Path, shipped: Path, episodes: int, progress: bool, command
                        for k, v in results.items()}
         tables[lob] = tables[lob].replace(f"| {shipped.name} |", "| TFVT (pretrained) |")
     return online, tables
+
+
+def _finished_study(study: Path, shipped: Path, lobby: str) -> bool:
+    """Whether ``study`` is a finished user study of ``shipped`` acting as it acts now.
+
+    A study's manifest comes last, so one without it is unfinished. One made at another
+    threshold (before the acting threshold was chosen, or by another model) is stale: it is
+    run again, not reused.
+    """
+    manifest = study / "manifest.json"
+    if not manifest.is_file():
+        return False
+    made_at = json.loads(manifest.read_text()).get("thresholds", {}).get(str(shipped))
+    acting = acting_threshold(shipped, lobby)
+    if made_at is not None and float(made_at) == acting:
+        return True
+    print(f"{study}: not a study of the model acting at {acting:.3f} (its manifest records "
+          f"{made_at}); running it again", flush=True)
+    return False
 
 
 def _write(out: Path, pt: Path, record: dict[str, Any], tables: dict[str, str], command: str,

@@ -155,3 +155,20 @@ def test_restudy_makes_the_installed_models_user_study_again_and_keeps_the_rest(
     text = (tmp_path / "docs" / "pretrained.md").read_text()
     assert "user study were made again by `lobby-sim make-pretrained --restudy`" in text
     assert "The robot acts (the user study below) at the threshold" in text
+    # A finished study is reused only where it was made at the acting threshold: one from
+    # before the choice (another threshold in its manifest) is run again when resumed.
+    shipped = recipe.pretrained_run(out / "export" / f"{WEIGHTS_NAME}.pt")
+    assert all(recipe._finished_study(out / f"online_{lob}", shipped, lob)
+               for lob in recipe.LOBBIES)
+    stale = out / "online_a_lobby" / "manifest.json"
+    manifest = json.loads(stale.read_text())
+    manifest["thresholds"] = {str(shipped): 0.5}
+    stale.write_text(json.dumps(manifest))
+    assert not recipe._finished_study(out / "online_a_lobby", shipped, "a_lobby")
+    again = recipe.restudy(out, online_episodes=1, acting_episodes=1, acting_candidates=(0.9,),
+                           progress=False)
+    assert json.loads(stale.read_text())["thresholds"][str(shipped)] == new["thresholds"][
+        "acting:a_lobby"]
+    for lob in recipe.LOBBIES:  # the same seeds, again
+        assert list(again["results"]["online"][lob]["TFVT (pretrained)"]["success"]) == list(
+            new["results"]["online"][lob]["TFVT (pretrained)"]["success"])
