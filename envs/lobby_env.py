@@ -451,11 +451,10 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
             action: the step's action, None at reset.
         """
         frame, snap = self.last_frame, self.last_snapshot
-        slot_intent = np.full(frame.person_ids.shape, "", dtype="<U12")
-        for k, pid in enumerate(frame.person_ids.tolist()):
-            row = snap.index_of(pid) if pid >= 0 else -1
-            if row >= 0:
-                slot_intent[k] = snap.intentions[row]
+        ids = frame.person_ids  # -1 where no person; pedestrian ids are unique and >= 0
+        slot, row = np.nonzero(ids[:, None] == snap.ped_ids[None, :])
+        slot_intent = np.full(ids.shape, "", dtype="<U12")
+        slot_intent[slot] = snap.intentions[row]
         return {
             "expert_action": self.expert_action.copy(),
             "rewards": self._rewards(action),

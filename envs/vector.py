@@ -96,11 +96,63 @@ def checked_actions(space: Any, actions: Any) -> np.ndarray:
 
 
 def merge_infos(env: VectorEnv, infos: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Per-lobby infos as one vector info (Gymnasium's ``key`` / ``_key`` arrays)."""
-    merged: dict[str, Any] = {}
-    for i, info in enumerate(infos):
-        merged = env._add_info(merged, info, i)
+    """Per-lobby infos as one vector info (Gymnasium's ``key`` / ``_key`` arrays).
+
+    The result is what Gymnasium's ``VectorEnv._add_info`` makes lobby by lobby (same keys in
+    the same order, same dtypes and values; tested). Where every lobby's info has the same
+    keys and each key one kind of value (most steps), each key is batched at once: lobby by
+    lobby, Gymnasium's per-key bookkeeping cost ~80 us per lobby-step (B 32, ~10% of a
+    step). Anything else (with ``SAME_STEP``, an ending lobby's ``final_obs`` beside lobbies
+    without it; values whose type differs between lobbies) goes Gymnasium's way.
+    """
+    merged = _merged_alike(infos, env.num_envs)
+    if merged is None:
+        merged = {}
+        for i, info in enumerate(infos):
+            merged = env._add_info(merged, info, i)
     return merged
+
+
+def _merged_alike(infos: Sequence[dict[str, Any]], n: int) -> dict[str, Any] | None:
+    """``_add_info``'s vector info of ``n`` infos with the same keys and kinds; else None."""
+    if len(infos) != n or n == 0:
+        return None
+    keys = list(infos[0])
+    if any(list(info) != keys for info in infos[1:]):
+        return None
+    merged: dict[str, Any] = {}
+    for key in keys:
+        values = [info[key] for info in infos]
+        kind = type(values[0])
+        if any(type(v) is not kind for v in values):
+            return None
+        # The kinds in _add_info's order of tests: final_obs, dict, scalar, array, object.
+        if key == "final_obs":
+            array: Any = _objects(values)
+        elif issubclass(kind, dict):
+            array = _merged_alike(values, n)
+            if array is None:
+                return None
+        elif kind in (int, float, bool) or issubclass(kind, np.number):
+            array = np.array(values, dtype=kind)
+        elif issubclass(kind, np.ndarray):
+            first = values[0]
+            if kind is not np.ndarray or any(v.shape != first.shape or v.dtype != first.dtype
+                                             for v in values):
+                return None
+            array = np.stack(values)
+        else:
+            array = _objects(values)
+        merged[key], merged[f"_{key}"] = array, np.ones(n, dtype=np.bool_)
+    return merged
+
+
+def _objects(values: Sequence[Any]) -> np.ndarray:
+    """A 1-D object array holding each value as it is (element by element, as _add_info)."""
+    array = np.full(len(values), None, dtype=object)
+    for i, v in enumerate(values):
+        array[i] = v
+    return array
 
 
 class PerLobbyVectorEnv(VectorEnv):

@@ -225,6 +225,19 @@ def test_expert_labels_come_with_responses():
     assert greeted >= 3
 
 
+def test_info_names_the_intention_of_each_person_token():
+    env = gym.make("LobbyGreeting-v0", overrides={"sensor.feature_dim": 32}).unwrapped
+    _, info = env.reset(seed=4)
+    named = 0
+    for _ in range(80):
+        _, _, _, _, info = env.step(info["expert_action"])
+        intention = {p.ped_id: p.intention for p in env.world.peds}
+        want = [intention.get(pid, "") for pid in info["token_person_ids"].tolist()]
+        assert info["intentions"] == want
+        named += sum(bool(w) for w in want)
+    assert named > 50  # persons were in view
+
+
 def test_render_rgb_array():
     env = gym.make("LobbyGreeting-v0", overrides=SMALL, render_mode="rgb_array")
     env.reset(seed=0)

@@ -214,3 +214,54 @@ def test_a_worker_error_reaches_the_caller_as_raised():
     with pytest.raises(ValueError, match=r"action\[1:\]: expected target bits"):
         vec.step(bad)
     vec.close()
+
+
+def _same_vector_info(a: dict, b: dict) -> bool:
+    """Equal keys in the same order, and equal arrays of the same type, dtype and shape."""
+    if list(a) != list(b):
+        return False
+    for key in a:
+        x, y = a[key], b[key]
+        if isinstance(x, dict):
+            if not (isinstance(y, dict) and _same_vector_info(x, y)):
+                return False
+        elif not (type(x) is type(y) and x.dtype == y.dtype and x.shape == y.shape
+                  and data_equivalence(list(x), list(y), exact=True)):
+            return False
+    return True
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_merged_infos_are_what_gymnasiums_add_info_makes(mode):
+    from envs.vector import _merged_alike, merge_infos
+
+    vec = LobbyVectorEnv(3, autoreset_mode=mode, **SHORT)
+    vec.reset(seed=2)
+    rng = np.random.default_rng(0)
+    batched = ended = 0
+    for _ in range(26):  # across two autoresets
+        a = (rng.random(vec.action_space.shape) * vec.single_action_space.nvec).astype(np.int64)
+        _, _, terminated, truncated, infos = vec.step_per_lobby(a)
+        gymnasium_way: dict = {}
+        for i, info in enumerate(infos):
+            gymnasium_way = vec._add_info(gymnasium_way, info, i)
+        assert _same_vector_info(merge_infos(vec, infos), gymnasium_way)
+        batched += _merged_alike(infos, 3) is not None
+        ended += int((terminated | truncated).any())
+    assert ended == 2 and batched == 26  # the lobbies end together: their infos are alike
+    # Kinds the env does not return: numpy scalars that are no np.number, values whose type
+    # or dtype differs between lobbies, lists, nested dicts, keys in another order.
+    odd = [
+        [{"b": np.bool_(True), "s": "x", "l": [1, 2], "d": {"f": 1.5, "i": 2}},
+         {"b": np.bool_(False), "s": "y", "l": [3], "d": {"f": 0.5, "i": 3}},
+         {"b": np.bool_(True), "s": "z", "l": [], "d": {"f": 2.0, "i": 4}}],
+        [{"v": 1}, {"v": 2.5}, {"v": 3}],
+        [{"a": 1, "b": 2}, {"b": 2, "a": 1}, {"a": 0, "b": 0}],
+        [{"x": np.zeros(2, np.float32)}, {"x": np.ones(2, np.float32)}, {"x": np.ones(2)}],
+    ]
+    for infos in odd:
+        gymnasium_way = {}
+        for i, info in enumerate(infos):
+            gymnasium_way = vec._add_info(gymnasium_way, info, i)
+        assert _same_vector_info(merge_infos(vec, infos), gymnasium_way), infos
+    vec.close()
