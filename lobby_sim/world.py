@@ -351,8 +351,16 @@ class World:
     def _aim_head(self) -> None:
         pts = [self._bodies[t].position for t in self.robot.targets if t in self._bodies]
         if pts:
-            c = np.mean(pts, axis=0) - self.robot.position
-            self.robot.command_head(math.atan2(float(c[1]), float(c[0])))
+            # The centroid as np.mean(pts, axis=0) computes it (a sum in order, then one
+            # division), bit for bit, without its array conversion: this runs every physics
+            # step while the robot acts.
+            sx, sy = pts[0]
+            for p in pts[1:]:
+                sx += p[0]
+                sy += p[1]
+            k = len(pts)
+            rx, ry = self.robot.position
+            self.robot.command_head(math.atan2(float(sy / k - ry), float(sx / k - rx)))
 
     def apply_response(self, ped_id: int, kind: str) -> None:
         """Make pedestrian ``ped_id`` react to the robot ("engage", "acknowledge", ...)."""
@@ -622,15 +630,15 @@ class World:
 
     def _sync_to_peds(self) -> None:
         """Copy the array state onto the Pedestrian objects (before behaviours read them)."""
-        for i, p in enumerate(self.peds):
+        # tolist() gives the Python floats and ints that float() and int() of each element give.
+        rows = zip(self.peds, self._body_yaw.tolist(), self._head_yaw.tolist(),
+                   self._walked.tolist(), self._walk_time.tolist(), self._turns.tolist(),
+                   self._last_heading.tolist())
+        for i, (p, body, head, walked, walking, turns, lh) in enumerate(rows):
             p.pos = self._pos[i].copy()
-            p.body_yaw = float(self._body_yaw[i])
-            p.head_yaw = float(self._head_yaw[i])
-            p.distance_walked = float(self._walked[i])
-            p.time_walking = float(self._walk_time[i])
-            p.heading_changes = int(self._turns[i])
-            lh = self._last_heading[i]
-            p.last_heading = None if np.isnan(lh) else float(lh)
+            p.body_yaw, p.head_yaw = body, head
+            p.distance_walked, p.time_walking, p.heading_changes = walked, walking, turns
+            p.last_heading = None if math.isnan(lh) else lh
 
     def _behaviour_tick(self, dt: float) -> None:
         """Run the behaviours and re-plan routes; gather their requests into arrays."""

@@ -291,6 +291,30 @@ def test_snapshots_report_each_pedestrian_as_they_are_now():
     assert len(seen) > 20 and any(r.left_at is not None for r in world.records.values())
 
 
+def test_the_head_aims_at_the_centroid_of_the_targets_present():
+    import math
+
+    from lobby_sim.world import wrap_angle
+
+    cfg = load_scenario("a_lobby", {"arrivals.rate_per_minute": 20.0})
+    world = World(cfg, np.random.default_rng(5), warmup=60.0)
+    ids = [p.ped_id for p in world.peds]
+    assert len(ids) >= 4
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        targets = rng.choice(ids, int(rng.integers(1, len(ids) + 1)), replace=False).tolist()
+        world.robot.targets = tuple(targets) + (10**6,)  # one who is not there: left out
+        world._aim_head()
+        c = np.mean([world._bodies[t].position for t in targets], axis=0) - world.robot.position
+        yaw = math.atan2(float(c[1]), float(c[0]))
+        rel = float(np.clip(wrap_angle(yaw - world.robot.yaw), -world.robot.limit,
+                            world.robot.limit))
+        assert world.robot.head_command == float(wrap_angle(world.robot.yaw + rel))
+        for _ in range(3):
+            world.step(DT)
+            ids = [p.ped_id for p in world.peds] or ids
+
+
 def test_bad_rng_is_refused():
     with pytest.raises(TypeError, match="Generator"):
         World(load_scenario("a_lobby"), rng=0)  # type: ignore[arg-type]
