@@ -612,21 +612,6 @@ class World:
                                         np.intp)
         self._native_count = len(native)
         self._dirty = True
-        # What snapshots report of each pedestrian that does not change while they are in the
-        # lobby: made once per change of who is present, shared (read-only) by the snapshots.
-        self._fixed = {} if n == 0 else dict(
-            ped_ids=np.array([p.ped_id for p in peds], np.int64),
-            intentions=np.array([p.intention for p in peds], dtype="<U12"),
-            group_ids=gid,
-            heights=np.array([p.height for p in peds]),
-            genders=np.array([p.gender for p in peds], dtype="<U12"),
-            age_groups=np.array([p.age_group for p in peds], dtype="<U12"),
-            hurried=np.array([p.hurried for p in peds], bool),
-            sociability=np.array([p.sociability for p in peds]),
-            appearance=np.array([p.appearance for p in peds]),
-        )
-        for a in self._fixed.values():
-            a.setflags(write=False)
 
     def _sync_to_peds(self) -> None:
         """Copy the array state onto the Pedestrian objects (before behaviours read them)."""
@@ -796,11 +781,18 @@ class World:
             owner, cls, opos, oz, osize = carried_objects(peds, pos, self._body_yaw,
                                                           self._head_yaw)
             arrays = dict(
-                self._fixed,
+                ped_ids=np.array([p.ped_id for p in peds], np.int64),
                 positions=pos,
                 velocities=vel,
                 body_yaw=self._body_yaw.copy(),
                 head_yaw=self._head_yaw.copy(),
+                intentions=np.array([p.intention for p in peds], dtype="<U12"),
+                group_ids=np.array([p.group_id for p in peds], np.int64),
+                heights=np.array([p.height for p in peds]),
+                genders=np.array([p.gender for p in peds], dtype="<U12"),
+                age_groups=np.array([p.age_group for p in peds], dtype="<U12"),
+                hurried=np.array([p.hurried for p in peds], bool),
+                sociability=np.array([p.sociability for p in peds]),
                 phase=np.array([p.phase for p in peds], dtype="<U12"),
                 phone_raised=np.array([p.phone_raised for p in peds], bool),
                 waving=np.array([p.waving for p in peds], bool),
@@ -809,7 +801,8 @@ class World:
                 engaged=np.array([p.engaged for p in peds], bool),
                 annoyed=np.array([p.annoyed for p in peds], bool),
                 greeted_count=np.array([p.greeted_count for p in peds], np.int64),
-                entered_at=self._entered.copy(),
+                entered_at=np.array([p.entered_at for p in peds]),
+                appearance=np.array([p.appearance for p in peds]),
                 obj_owner=owner, obj_class=cls, obj_positions=opos, obj_z=oz, obj_size=osize,
             )
         for a in arrays.values():

@@ -268,29 +268,6 @@ def test_warmup_fills_the_lobby_and_resets_the_clock():
     assert sum(c > 0 for c in counts) >= 4
 
 
-def test_snapshots_report_each_pedestrian_as_they_are_now():
-    # The per-pedestrian fields that are kept between snapshots (made when someone arrives or
-    # leaves) equal the pedestrians' own, through a warm-up's clock shift, arrivals and exits.
-    cfg = load_scenario("a_lobby", {"arrivals.rate_per_minute": 12.0})
-    world = World(cfg, np.random.default_rng(3), warmup=30.0)
-    fields = {"ped_ids": "ped_id", "intentions": "intention", "group_ids": "group_id",
-              "heights": "height", "genders": "gender", "age_groups": "age_group",
-              "hurried": "hurried", "sociability": "sociability", "entered_at": "entered_at",
-              "appearance": "appearance", "phase": "phase", "greeted_count": "greeted_count"}
-    seen = set()
-    for _ in range(240):  # 120 s at 0.5 s
-        for _ in range(10):
-            world.step(DT)
-        snap = world.snapshot()
-        seen.update(snap.ped_ids.tolist())
-        for field, attr in fields.items():
-            now = np.array([getattr(p, attr) for p in world.peds]).reshape(
-                getattr(snap, field).shape)
-            assert np.array_equal(getattr(snap, field), now), field
-            assert not getattr(snap, field).flags.writeable
-    assert len(seen) > 20 and any(r.left_at is not None for r in world.records.values())
-
-
 def test_the_head_aims_at_the_centroid_of_the_targets_present():
     import math
 
