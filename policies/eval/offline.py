@@ -37,6 +37,7 @@ from policies.train.validation import (
     labelled_rows,
     max_f1_on,
     operating_threshold,
+    recorded_acting_threshold,
     score_steps,
     threshold_source,
     validation_sets,
@@ -46,7 +47,8 @@ from policies.train.validation import (
 def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
                     threshold: float | None, library: ActionLibrary,
                     threshold_chosen_on: str = "validation",
-                    actor_threshold: float | None = None) -> dict[str, Any]:
+                    actor_threshold: float | None = None,
+                    acting_threshold: float | None = None) -> dict[str, Any]:
     """Table I metrics on a scored test set: the paper's samples (every positive, all negatives).
 
     Args:
@@ -63,6 +65,10 @@ def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
             tested at ~1:60, its NULL is under-weighted and it over-fires, where the trigger
             head's threshold is calibrated on validation data; ``actor_calibrated`` gives the
             actor the same calibration (initiate iff 1 - p̂(NULL) >= H_a).
+        acting_threshold: the H the robot acts at (chosen online on validation seeds,
+            :func:`policies.eval.acting.choose_acting_threshold`), for the event level as
+            the robot acts there too (``event_busy_acting``; None: left out). The per-step
+            metrics keep ``threshold``, the point that maximises per-step F1.
 
     Raises:
         ValueError: on a NaN or infinite threshold.
@@ -95,7 +101,7 @@ def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
     # Event level: every step of each test episode, a trigger within +-0.5 s of the expert's.
     # Raw: every firing step counts. "busy": as the robot acts, a firing step starts the action
     # the model picks and the robot is busy for its duration, so the steps inside are no acts.
-    events, events_busy = [], []
+    events, events_busy, events_acting = [], [], []
     durations = np.array([library.duration(k) if k else 0.0 for k in range(len(library))])
     lib = library
     pred_cat, exp_cat = [], []
@@ -109,11 +115,18 @@ def offline_metrics(scores: dict[str, np.ndarray], ds: EpisodeDataset,
         busy = durations[np.asarray(scores["argmax_action"][sel], np.int64)]
         events_busy.append(event_scores(t, fired, t[expert_ids > 0], tolerance=0.5,
                                         refractory=busy))
+        if acting_threshold is not None:
+            events_acting.append(event_scores(t, scores["trigger"][sel] >= acting_threshold,
+                                              t[expert_ids > 0], tolerance=0.5,
+                                              refractory=busy))
         for k in np.flatnonzero(expert_ids > 0):
             pred_cat.append(lib.actions[int(scores["argmax_action"][sel][k])].category)
             exp_cat.append(lib.actions[int(expert_ids[k])].category)
     res["event"] = combine_event_scores(events)
     res["event_busy"] = combine_event_scores(events_busy)
+    if acting_threshold is not None:
+        res["acting_threshold"] = float(acting_threshold)
+        res["event_busy_acting"] = combine_event_scores(events_acting)
     res["category_agreement"] = category_agreement(pred_cat, exp_cat) if pred_cat else float(
         "nan")
     res["_curve"] = {"scores": trig.tolist(), "labels": y.tolist()}
@@ -149,7 +162,8 @@ def evaluate_run(run: str | os.PathLike[str], data: str | os.PathLike[str],
     actor_threshold = operating_threshold(run, scenario, model, manifest, score="actor")
     chosen_on = threshold_source(run, scenario, manifest)
     scores = score_steps(model, ds, range(len(ds.shards)), progress=progress)
-    res = offline_metrics(scores, ds, threshold, library, chosen_on, actor_threshold)
+    res = offline_metrics(scores, ds, threshold, library, chosen_on, actor_threshold,
+                          recorded_acting_threshold(run, scenario))
     if write:
         name = Path(data).name
         save_text(run / f"eval_{name}.md", format_report(res, run, data))
@@ -232,7 +246,15 @@ def format_report(res: dict[str, Any], run, data, on: str | None = None) -> str:
               f"every firing step; as the robot acts (busy for the picked action's duration "
               f"after it fires, so the steps inside start nothing): precision "
               f"{eb['precision']:.3f}, recall {eb['recall']:.3f}, F1 {eb['f1']:.3f}."
-              + (f" Where it loses greetings: {losses}." if losses else ""),
+              + (f" Where it loses greetings: {losses}." if losses else "")]
+    if "event_busy_acting" in res:
+        ea = res["event_busy_acting"]
+        losses = event_losses(ea)
+        lines += [f"At the threshold the robot acts at, H = {res['acting_threshold']:.3f} "
+                  f"(chosen online on validation seeds), as the robot acts: precision "
+                  f"{ea['precision']:.3f}, recall {ea['recall']:.3f}, F1 {ea['f1']:.3f}."
+                  + (f" Where it loses greetings: {losses}." if losses else "")]
+    lines += [
               f"Action-category agreement with the expert at its triggers: "
               f"{res['category_agreement']:.3f} (categories: {', '.join(CATEGORIES)})."]
     return "\n".join(lines) + "\n"

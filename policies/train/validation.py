@@ -290,10 +290,17 @@ def acting_threshold(run: str | os.PathLike[str], scenario: str | None = None,
     its max-F1 operating point (:func:`operating_threshold`). Offline metrics (Table I) always
     use the max-F1 point: per-step F1 is what it maximises.
     """
-    recorded = _threshold_cache(Path(run))["thresholds"].get(f"{ACTING}{scenario or '*'}")
+    recorded = recorded_acting_threshold(run, scenario)
     if recorded is not None:
-        return float(recorded)
+        return recorded
     return operating_threshold(run, scenario, manifest=manifest)
+
+
+def recorded_acting_threshold(run: str | os.PathLike[str], scenario: str | None = None
+                              ) -> float | None:
+    """The acting threshold chosen online for ``scenario`` and kept in the run, else None."""
+    recorded = _threshold_cache(Path(run))["thresholds"].get(f"{ACTING}{scenario or '*'}")
+    return None if recorded is None else float(recorded)
 
 
 def put_acting(store: dict[str, Any], scenario: str | None, threshold: float,
