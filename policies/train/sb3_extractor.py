@@ -7,12 +7,14 @@ observation as what it is, a set of tokens per frame: a small MLP per token, poo
 valid tokens of each frame, then the frames combined: about 60k weights at the defaults
 (0.23M with SB3's default heads, 58x fewer than the default policy's).
 
-Measured with ``lobby-sim bench rl --suite stock`` (2 shared cores, 1 torch thread): PPO's
-update is about 6x faster and ``learn`` about 3x, but collection only about 1.2x, because
-collecting is dominated by the env and by SB3's per-step work for this action space (21
-Categoricals: the action id and 20 target bits), not by the extractor. With several torch
-threads on a busy machine its many small ops stall on spinning threads:
-``torch.set_num_threads(1)`` for one env.
+Measured with ``lobby-sim bench rl --suite stock`` (2 cores, 1 torch thread): at equal
+lobbies PPO's update is about 5-6x faster and ``learn`` 3-4.5x, but collection only 1.4-1.8x,
+because collecting is dominated by the env and by SB3's per-step work for this action space (21
+Categoricals: the action id and 20 target bits), not by the extractor. Many lobbies in one
+``VecEnv`` (:func:`policies.train.sb3_vec_env.make_lobby_vec_env`) share that per-step work:
+with 16 lobbies it collects about 7x faster than the default policy on one env. With several
+torch threads on a busy machine its many small ops stall on spinning threads:
+``torch.set_num_threads(1)``.
 
 It is a baseline for stock algorithms (PPO, A2C), not the TFVT model: its summary is
 permutation-invariant, so SB3's action head sees *who is there*, not *which slot is whom*; the

@@ -8,13 +8,15 @@ update) and PPO on every weight with the softmax action. Then where the time goe
 env stepping vs the policy's forward; update: PPO epochs), from timers around the two phases.
 
 Suite ``stock`` (issue #16): stock SB3 PPO with ``MultiInputPolicy`` on ``LobbyGreeting-v1``
-(D 512, one env, SB3's defaults but ``n_steps``), side by side in one process: SB3's default
-extractor (``CombinedExtractor``: every key flattened, 102,400 feature values into a 13.4M-weight
-MLP) and :class:`policies.train.sb3_extractor.TokenFeaturesExtractor`; beside them the env alone
-(random actions), the ceiling of collection. Env-steps/s of collection (``collect_rollouts``,
-timed by callbacks) and of ``learn`` end to end (collection plus the 10-epoch update), and the
-ratios. Issue #16's bar: the extractor collects at >= 5x the default's rate. The suite's
-default run takes about 40 s on 2 shared cores.
+(D 512, SB3's defaults but ``n_steps``), side by side in one process: SB3's default extractor
+(``CombinedExtractor``: every key flattened, 102,400 feature values into a 13.4M-weight MLP) and
+:class:`policies.train.sb3_extractor.TokenFeaturesExtractor`, each on one lobby (SB3's
+``DummyVecEnv`` of ``gym.make``, as stock SB3 runs an env) and on ``--stock-envs`` lobbies of
+the native vector env; beside them the env alone (random actions). Env-steps/s of collection
+(``collect_rollouts``, timed by callbacks) and of ``learn`` end to end (collection plus the
+10-epoch update), and the ratios: the extractor alone at equal lobbies, and the shipped recipe
+(token extractor, vector env) against today's stock use (default extractor, one lobby), issue
+#16's bar of 5x. The suite's default run takes about 1.5 minutes on 2 cores.
 
 Run: ``lobby-sim bench rl`` (both suites; ``--suite stock`` or ``--suite tfvt`` for one), or
 ``python benchmarks/bench_rl.py`` from a checkout.
@@ -119,7 +121,7 @@ def stock_row(vec, n_steps: int, rollouts: int, extractor: bool) -> dict:
     """Stock SB3 PPO ``MultiInputPolicy`` on ``vec``: weights, collection and learn rates.
 
     Args:
-        vec: the SB3 vector env (one LobbyGreeting env).
+        vec: the SB3 vector env (LobbyGreeting lobbies).
         n_steps: PPO's rollout length.
         rollouts: rollouts (and updates) ``learn`` runs.
         extractor: use :class:`TokenFeaturesExtractor` (else SB3's default extractor).
@@ -164,10 +166,26 @@ def env_alone_rate(env_id: str, overrides: dict, seconds: float) -> float:
     return rate
 
 
-def stock(args: argparse.Namespace) -> dict:
-    """The stock-SB3 suite: print its table, return its rows."""
-    from policies.train.finetune import make_vec
+STOCK_ROWS = (("default", 1), ("token", 1), ("default", "B"), ("token", "B"))
+"""The stock suite's rows: (extractor, lobbies); "B" is ``--stock-envs``."""
 
+
+def stock(args: argparse.Namespace) -> dict:
+    """The stock-SB3 suite: print its table, return its rows.
+
+    Four rows, each PPO on a rollout of ``--n-steps`` env-steps in all: SB3's default extractor
+    and the token extractor, on one lobby (how stock SB3 runs a Gymnasium env: the issue's
+    "today") and on ``--stock-envs`` lobbies of the native vector env
+    (:func:`policies.train.sb3_vec_env.make_lobby_vec_env`, over one worker process per core).
+    Ratios: the extractor alone (token ÷ default at equal lobbies) and the shipped recipe
+    (token extractor on the vector env) ÷ today's stock (default extractor, one lobby), issue
+    #16's bar.
+    """
+    from policies.train.finetune import make_vec, native_processes
+
+    if args.stock_envs < 2 or args.n_steps % args.stock_envs:
+        raise ValueError(f"--stock-envs: expected at least 2 lobbies that divide --n-steps "
+                         f"({args.n_steps}), got {args.stock_envs}")
     overrides = {"sensor.feature_dim": args.feature_dim}
     old_threads = torch.get_num_threads()
     old_validate = torch.distributions.Distribution._validate_args
@@ -175,45 +193,64 @@ def stock(args: argparse.Namespace) -> dict:
     # SB3 builds 21 torch Categoricals per step for this action space (the id and 20 target
     # bits); their argument checks are a share of collection that no extractor removes.
     torch.distributions.Distribution.set_default_validate_args(not args.no_validate_args)
+    vecs = {}
     try:
         base = baseline_ops_per_second()
         alone = env_alone_rate("LobbyGreeting-v1", overrides, 1.0)
-        vec = make_vec("a_lobby", 1, 0, overrides, self_memory=True)
-        rows: dict[str, dict] = {}
+        # One lobby: SB3's DummyVecEnv of gym.make, stock SB3's own way to run an env.
+        vecs[1] = make_vec("a_lobby", 1, 0, overrides, self_memory=True, vec_env="subproc")
+        vecs[args.stock_envs] = make_vec("a_lobby", args.stock_envs, 0, overrides,
+                                         self_memory=True)
+        rows: dict[tuple[str, int], dict] = {}
         # Interleaved rounds, the best of each row kept: a shared machine's load drifts
         # between rows; what is left is the rows' own difference.
         for _ in range(args.repeats):
-            for name in ("default", "token"):
-                r = stock_row(vec, args.n_steps, args.rollouts, extractor=name == "token")
-                if name not in rows or r["learn_rate"] > rows[name]["learn_rate"]:
-                    rows[name] = r
-        vec.close()
+            for name, envs in STOCK_ROWS:
+                envs = args.stock_envs if envs == "B" else envs
+                r = stock_row(vecs[envs], args.n_steps // envs, args.rollouts,
+                              extractor=name == "token")
+                if (name, envs) not in rows or r["learn_rate"] > rows[name, envs]["learn_rate"]:
+                    rows[name, envs] = r
     finally:
+        for vec in vecs.values():
+            vec.close()
         torch.set_num_threads(old_threads)
         torch.distributions.Distribution.set_default_validate_args(old_validate)
-    d, t = rows["default"], rows["token"]
+    b = args.stock_envs
     print(f"stock SB3 PPO MultiInputPolicy on LobbyGreeting-v1: D {args.feature_dim}, history "
-          f"10, 1 env, n_steps {args.n_steps}, {args.rollouts} rollout(s) + update(s) of 10 "
-          f"epochs, best of {args.repeats} interleaved round(s), torch threads "
-          f"{args.threads}, torch distribution argument checks "
-          f"{'off' if args.no_validate_args else 'on (the default)'}; baseline "
+          f"10, a rollout of {args.n_steps} env-steps (n_steps x lobbies), {args.rollouts} "
+          f"rollout(s) + update(s) of 10 epochs, best of {args.repeats} interleaved round(s), "
+          f"torch threads {args.threads}, torch distribution argument checks "
+          f"{'off' if args.no_validate_args else 'on (the default)'}; {b} lobbies: the native "
+          f"vector env over {native_processes(b)} worker process(es); baseline "
           f"{base / 1e3:.0f} k small numpy ops/s (same process); the env alone (random "
           f"actions): {alone:.0f} steps/s\n")
-    print("| features extractor | weights | env-steps | collection [s] | collection "
+    print("| features extractor | lobbies | weights | env-steps | collection [s] | collection "
           "env-steps/s | update [s] | learn env-steps/s (SB3's time/fps) |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
-    for name, label in (("default", "SB3 default (CombinedExtractor)"),
-                        ("token", "TokenFeaturesExtractor")):
-        r = rows[name]
-        print(f"| {label} | {r['params'] / 1e6:.2f}M | {r['steps']} | {r['collect']:.1f} | "
-              f"{r['collect_rate']:.1f} | {r['update']:.1f} | {r['learn_rate']:.1f} |")
-    collect_ratio = t["collect_rate"] / d["collect_rate"]
-    learn_ratio = t["learn_rate"] / d["learn_rate"]
-    print(f"| ratio token / default | {d['params'] / t['params']:.0f}x fewer | | | "
-          f"{collect_ratio:.1f}x (bar {STOCK_GOAL:.0f}x: "
-          f"{'met' if collect_ratio >= STOCK_GOAL else 'missed'}) | | {learn_ratio:.1f}x |")
-    return {"stock/default": d, "stock/token": t, "env_alone": alone,
-            "collect_ratio": collect_ratio, "learn_ratio": learn_ratio}
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    labels = {"default": "SB3 default (CombinedExtractor)", "token": "TokenFeaturesExtractor"}
+    for (name, envs), r in sorted(rows.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        print(f"| {labels[name]} | {envs} | {r['params'] / 1e6:.2f}M | {r['steps']} | "
+              f"{r['collect']:.1f} | {r['collect_rate']:.1f} | {r['update']:.1f} | "
+              f"{r['learn_rate']:.1f} |")
+
+    def ratio(label: str, top: dict, bottom: dict, bar: bool = False) -> tuple[float, float]:
+        c, lr = top["collect_rate"] / bottom["collect_rate"], top["learn_rate"] / bottom[
+            "learn_rate"]
+        verdict = f" (bar {STOCK_GOAL:.0f}x: {'met' if c >= STOCK_GOAL else 'missed'})"
+        print(f"| {label} | | | | | {c:.1f}x{verdict if bar else ''} | | {lr:.1f}x |")
+        return c, lr
+
+    d1, t1, db, tb = rows["default", 1], rows["token", 1], rows["default", b], rows["token", b]
+    alone_1 = ratio("extractor alone, 1 lobby: token / default", t1, d1)
+    alone_b = ratio(f"extractor alone, {b} lobbies: token / default", tb, db)
+    shipped = ratio(f"shipped recipe (token, {b} lobbies) / today's stock (default, 1 lobby)",
+                    tb, d1, bar=True)
+    return {"stock/default": d1, "stock/token": t1, "stock/default_vec": db,
+            "stock/token_vec": tb, "env_alone": alone, "collect_ratio": alone_1[0],
+            "learn_ratio": alone_1[1], "vec_collect_ratio": alone_b[0],
+            "vec_learn_ratio": alone_b[1], "shipped_collect_ratio": shipped[0],
+            "shipped_learn_ratio": shipped[1]}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -225,7 +262,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--envs", type=int, default=2, help="tfvt: envs (lobbies)")
     ap.add_argument("--vec", nargs="+", choices=("native", "subproc"),
                     default=["native", "subproc"], help="tfvt: the vector envs to time")
-    ap.add_argument("--n-steps", type=int, default=256, help="rollout length per env")
+    ap.add_argument("--n-steps", type=int, default=256,
+                    help="tfvt: rollout length per env; stock: env-steps per rollout in all")
     ap.add_argument("--feature-dim", type=int, default=512)
     ap.add_argument("--rollouts", type=int, default=1,
                     help="stock: rollouts (each followed by an update) per row")
@@ -234,6 +272,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--threads", type=int, default=1,
                     help="stock: torch threads for both rows (1: small ops on a shared "
                          "machine run faster without a second, spinning thread)")
+    ap.add_argument("--stock-envs", type=int, default=16,
+                    help="stock: lobbies of the native vector env in the vector rows (each "
+                         "collects --n-steps / this steps per lobby; one policy forward and "
+                         "one action distribution serve them all per step)")
     ap.add_argument("--no-validate-args", action="store_true",
                     help="stock: torch.distributions.Distribution.set_default_validate_args("
                          "False) for both rows (a user-side switch; SB3 leaves it on)")
