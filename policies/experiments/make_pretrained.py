@@ -166,7 +166,7 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
                                               progress=progress)) for lob in LOBBIES}
     stamps["evaluate offline"] = time.perf_counter() - t
     t = time.perf_counter()
-    online, tables = _user_study(out, shipped, online_episodes, progress, command)
+    online, tables, _ = _user_study(out, shipped, online_episodes, progress, command)
     stamps["user study"] = time.perf_counter() - t
     results = {"offline": offline, "online": online,
                "seeds": {lob: {"test": [SEEDS[lob]["test"], SEEDS[lob]["test"] + test_episodes
@@ -190,25 +190,36 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
 
 
 def _choose_acting(pt: Path, episodes: int, candidates: tuple[float, ...], progress: bool
-                   ) -> None:
-    """Choose and record each lobby's acting threshold the record of ``pt`` lacks."""
+                   ) -> list[str]:
+    """Choose and record each lobby's acting threshold the record of ``pt`` lacks.
+
+    Returns:
+        the lobbies chosen now (none: every lobby had one).
+    """
     # On validation seeds; kept in the record (a rerun resumes here). One pool of worker
     # processes for every lobby still to choose, none when all are chosen.
     chosen = pretrained_record(pt)["thresholds"]
     missing = [lob for lob in LOBBIES if f"{ACTING}{lob}" not in chosen]
     if not missing:
-        return
+        return []
     with make_executor(2, None) as executor:
         for lob in missing:
             record_choice(str(pt), choose_acting_threshold(
                 str(pt), lob, candidates, episodes, executor=executor, progress=progress))
+    return missing
 
 
 def _user_study(out: Path, shipped: Path, episodes: int, progress: bool, command: str
-                ) -> tuple[dict[str, Any], dict[str, str]]:
-    """The user study of ``shipped`` beside reactive and expert per lobby: results, tables."""
+                ) -> tuple[dict[str, Any], dict[str, str], list[str]]:
+    """The user study of ``shipped`` beside reactive and expert per lobby.
+
+    Returns:
+        (results, tables, the lobbies whose study ran now: the others' finished ones were
+        reused).
+    """
     online: dict[str, Any] = {}
     tables: dict[str, str] = {}
+    ran: list[str] = []
     for lob in LOBBIES:
         study = out / f"online_{lob}"
         if _finished_study(study, shipped, lob):
@@ -218,10 +229,11 @@ def _user_study(out: Path, shipped: Path, episodes: int, progress: bool, command
             results, tables[lob] = evaluate_online(
                 [str(shipped), "reactive", "expert"], lob, episodes, SEEDS[lob]["online"],
                 out_dir=study, progress=progress, command=command, workers=2)
+            ran.append(lob)
         online[lob] = {("TFVT (pretrained)" if k == shipped.name else k): v
                        for k, v in results.items()}
         tables[lob] = tables[lob].replace(f"| {shipped.name} |", "| TFVT (pretrained) |")
-    return online, tables
+    return online, tables, ran
 
 
 def _finished_study(study: Path, shipped: Path, lobby: str) -> bool:
@@ -289,12 +301,16 @@ def restudy(out: str | os.PathLike[str], online_episodes: int = 100,
         shutil.copyfile(installed.with_suffix(".pt"), pt)
         shutil.copyfile(installed, pt.with_suffix(".json"))
     t0 = time.perf_counter()
+    # A stage's time is kept only where it did work: a resumed call that reuses a stage keeps
+    # the record's earlier time for it.
     stamps: dict[str, float] = {}
-    _choose_acting(pt, acting_episodes, acting_candidates, progress)
-    stamps["acting thresholds"] = time.perf_counter() - t0
+    if _choose_acting(pt, acting_episodes, acting_candidates, progress):
+        stamps["acting thresholds"] = time.perf_counter() - t0
     t = time.perf_counter()
-    online, tables = _user_study(out, pretrained_run(pt), online_episodes, progress, command)
-    stamps["user study"] = time.perf_counter() - t
+    online, tables, ran = _user_study(out, pretrained_run(pt), online_episodes, progress,
+                                      command)
+    if ran:
+        stamps["user study"] = time.perf_counter() - t
     record = pretrained_record(pt)
     res = record["results"]
     res["online"] = online

@@ -172,3 +172,8 @@ def test_restudy_makes_the_installed_models_user_study_again_and_keeps_the_rest(
     for lob in recipe.LOBBIES:  # the same seeds, again
         assert list(again["results"]["online"][lob]["TFVT (pretrained)"]["success"]) == list(
             new["results"]["online"][lob]["TFVT (pretrained)"]["success"])
+    # The resumed call chose no threshold: the record keeps the first call's time for that
+    # stage, and the user study's (one lobby run again) is the new call's.
+    first, second = new["results"]["stage_seconds"], again["results"]["stage_seconds"]
+    assert second["acting thresholds"] == first["acting thresholds"] > 0.5
+    assert second["user study"] != first["user study"]
