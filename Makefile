@@ -4,6 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 EXTRAS := $(VENV)/.installed-extras
+BENCH := $(VENV)/.installed-bench
 
 .PHONY: demo picture pretrained test test-slow lint bench clean
 
@@ -42,7 +43,12 @@ test-slow: $(EXTRAS)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check lobby_sim envs policies tests benchmarks
 
-bench: $(STAMP)
+# The env suite times PySocialForce (the bench extra) beside the lobby.
+$(BENCH): $(STAMP)
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[bench]"
+	touch $(BENCH)
+
+bench: $(BENCH)
 	$(VENV)/bin/lobby-sim bench all
 
 clean:
