@@ -214,7 +214,7 @@ def evaluate_validation(run: str | os.PathLike[str], progress: bool = True
             thresholds[score] = max_f1_on(s, y, run, what)
         for ds, shards, scores in scored:
             res = offline_metrics(scores, ds, thresholds["trigger"], library, what,
-                                  thresholds["actor"])
+                                  thresholds["actor"], recorded_acting_threshold(run, scenario))
             res["episodes"] = [ds.seeds[i] for i in shards]
             name = str(scenario) if len(sets) == 1 else f"{scenario} ({ds.root.name})"
             out[name] = res
