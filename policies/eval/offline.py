@@ -254,9 +254,8 @@ def format_report(res: dict[str, Any], run, data, on: str | None = None) -> str:
                   f"(chosen online on validation seeds), as the robot acts: precision "
                   f"{ea['precision']:.3f}, recall {ea['recall']:.3f}, F1 {ea['f1']:.3f}."
                   + (f" Where it loses greetings: {losses}." if losses else "")]
-    lines += [
-              f"Action-category agreement with the expert at its triggers: "
-              f"{res['category_agreement']:.3f} (categories: {', '.join(CATEGORIES)})."]
+    lines.append(f"Action-category agreement with the expert at its triggers: "
+                 f"{res['category_agreement']:.3f} (categories: {', '.join(CATEGORIES)}).")
     return "\n".join(lines) + "\n"
 
 
