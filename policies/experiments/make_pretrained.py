@@ -91,15 +91,37 @@ LR_SCHEDULE = "cosine"
 """:attr:`policies.train.bc.BCConfig.lr_schedule` of the shipped recipe."""
 
 
+_EVENT_KEYS = ("precision", "recall", "f1", "tp", "n_pred", "n_expert", "blocked", "early")
+
+
 def _offline_row(res: dict[str, Any]) -> dict[str, Any]:
     keep = ("precision", "recall", "ap", "ar", "f1")
-    return {"threshold": res["threshold"], "positives": res["positives"],
-            "trigger_only": {k: res["trigger_only"][k] for k in keep},
-            "actor_only": {k: res["actor_only"].get(k) for k in keep},
-            "event_busy": {k: res.get("event_busy", {}).get(k)
-                           for k in ("precision", "recall", "f1", "tp", "n_pred", "n_expert",
-                                     "blocked", "early")},
-            "category_agreement": res.get("category_agreement")}
+    row = {"threshold": res["threshold"], "positives": res["positives"],
+           "trigger_only": {k: res["trigger_only"][k] for k in keep},
+           "actor_only": {k: res["actor_only"].get(k) for k in keep},
+           "event_busy": {k: res.get("event_busy", {}).get(k) for k in _EVENT_KEYS},
+           "category_agreement": res.get("category_agreement")}
+    if "event_busy_acting" in res:  # the event level at the threshold the robot acts at
+        row["acting_threshold"] = res["acting_threshold"]
+        row["event_busy_acting"] = {k: res["event_busy_acting"].get(k) for k in _EVENT_KEYS}
+    return row
+
+
+def _acting_events_text(record: dict[str, Any]) -> str:
+    """The event level at each lobby's acting threshold, in words.
+
+    "" where a lobby's offline results lack it, or were scored at another threshold than the
+    one the record now acts at (``--restudy`` chose again and kept the offline results).
+    """
+    offline = record["results"]["offline"]
+    rows = {lob: offline[lob] for lob in LOBBIES}
+    if not all("event_busy_acting" in o and o.get("acting_threshold") == record[
+            "thresholds"].get(ACTING + lob) for lob, o in rows.items()):
+        return ""
+    return ("At the thresholds the robot acts at, event F1 (busy): " + "; ".join(
+        f"{lob} {_f(o['event_busy_acting']['f1'])} at H {o['acting_threshold']:.3f} (P "
+        f"{_f(o['event_busy_acting']['precision'])}, R {_f(o['event_busy_acting']['recall'])})"
+        for lob, o in rows.items()) + ".")
 
 
 def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
@@ -425,6 +447,9 @@ def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
     if all(losses):
         lines += ["", "Where the event level loses greetings (busy): "
                   + "; ".join(f"{lob}: {text}" for lob, text in zip(LOBBIES, losses)) + "."]
+    acting_events = _acting_events_text(record)
+    if acting_events:
+        lines += ["", acting_events]
     lines += ["", "## Simulated user study (held-out seeds)", "",
               "Each policy on the same seeded episodes; value [95% bootstrap interval]. Success: "
               "receptive visitors the robot engaged; annoyance: responses that were annoyed; "

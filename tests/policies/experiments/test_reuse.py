@@ -177,3 +177,34 @@ def test_restudy_makes_the_installed_models_user_study_again_and_keeps_the_rest(
     first, second = new["results"]["stage_seconds"], again["results"]["stage_seconds"]
     assert second["acting thresholds"] == first["acting thresholds"] > 0.5
     assert second["user study"] != first["user study"]
+
+
+def test_the_report_gives_the_event_level_at_the_acting_thresholds_it_was_scored_at():
+    import copy
+    import json
+
+    from policies.experiments import make_pretrained as recipe
+    from policies.train.pretrained import WEIGHTS_DIR, WEIGHTS_NAME
+
+    shipped = json.loads((WEIGHTS_DIR / f"{WEIGHTS_NAME}.json").read_text())
+    tables = {lob: "" for lob in recipe.LOBBIES}
+    line = "At the thresholds the robot acts at, event F1 (busy): "
+    assert line not in recipe.report(shipped, tables, "cmd")  # a record from before
+    record = copy.deepcopy(shipped)
+    res = {"threshold": 0.86, "positives": 10, "negatives": 90,
+           "trigger_only": {"precision": 0.8, "recall": 0.7, "f1": 0.75, "ap": 0.8, "ar": 0.9},
+           "actor_only": {"precision": 0.5, "recall": 0.5, "f1": 0.5},
+           "event_busy": {"precision": 0.8, "recall": 0.7, "f1": 0.747, "tp": 7, "n_pred": 9,
+                          "n_expert": 10, "blocked": 1, "early": 1},
+           "category_agreement": 0.8}
+    for lob in recipe.LOBBIES:
+        acting = record["thresholds"][f"acting:{lob}"]
+        record["results"]["offline"][lob] = recipe._offline_row(
+            {**res, "acting_threshold": acting,
+             "event_busy_acting": {**res["event_busy"], "f1": 0.612, "precision": 0.9}})
+    text = recipe.report(record, tables, "cmd")
+    assert line in text
+    assert f"a_lobby 0.612 at H {record['thresholds']['acting:a_lobby']:.3f} (P 0.900" in text
+    # Offline results scored at a threshold the record no longer acts at are not shown.
+    record["thresholds"]["acting:b_lobby"] += 0.01
+    assert line not in recipe.report(record, tables, "cmd")
