@@ -35,6 +35,7 @@ from typing import Any
 from envs.dataset import generate
 from envs.executors import make_executor
 from lobby_sim.atomic_write import save_json, save_text
+from policies.common.metrics import EVENT_COUNTS
 from policies.common.provenance import provenance
 from policies.eval.acting import CANDIDATES, choose_acting_threshold, record_choice
 from policies.eval.offline import evaluate_run, event_losses
@@ -91,7 +92,7 @@ LR_SCHEDULE = "cosine"
 """:attr:`policies.train.bc.BCConfig.lr_schedule` of the shipped recipe."""
 
 
-_EVENT_KEYS = ("precision", "recall", "f1", "tp", "n_pred", "n_expert", "blocked", "early")
+_EVENT_KEYS = ("precision", "recall", "f1", *EVENT_COUNTS)
 
 
 def _offline_row(res: dict[str, Any]) -> dict[str, Any]:
