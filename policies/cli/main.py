@@ -984,10 +984,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after the export, scoring nothing on test episodes or user-study "
                         "seeds (compare a recipe on validation seeds first; a rerun resumes)")
     p.add_argument("--restudy", action="store_true",
-                   help="only choose the acting thresholds (where the record has none) and run "
-                        "the user study of the installed model again, keeping its weights, "
-                        "training and offline results (e.g. after the simulated responses "
-                        "changed; about 40 minutes)")
+                   help="only choose the acting thresholds (where the record has none), score "
+                        "the recorded test episodes and run the user study of the installed "
+                        "model again, keeping its weights and training (e.g. after the "
+                        "simulated responses changed; about 15 minutes, 45 when the thresholds "
+                        "are chosen)")
     p.add_argument("--install", action="store_true",
                    help="copy the files into policies/weights/ and the report to docs/")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -296,15 +296,17 @@ def restudy(out: str | os.PathLike[str], online_episodes: int = 100,
             acting_episodes: int = ACTING_EPISODES,
             acting_candidates: tuple[float, ...] = CANDIDATES, install: bool = False,
             progress: bool = True, command: str = "") -> dict[str, Any]:
-    """The installed model's acting thresholds and user study made again; the rest kept.
+    """The installed model's acting thresholds, test scores and user study made again.
 
     For when what the robot does changed (the simulated responses, the acting rule) but its
     weights did not: copies the installed files (``policies/weights/``) to ``OUT/export``,
-    chooses the acting thresholds on validation seeds where the record has none, runs the
-    user study on the recipe's held-out seeds into ``OUT/online_<lobby>`` and writes the
-    record's online results and ``OUT/pretrained.md`` (training and offline results as
-    recorded: they do not depend on the acting threshold). ``install`` copies them back.
-    Resumable like :func:`make_pretrained`.
+    chooses the acting thresholds on validation seeds where the record has none, scores the
+    recorded test episodes again (made again in ``OUT/data/<lobby>_test``, seeded as
+    recorded: the event level at the acting thresholds depends on them; every other offline
+    figure comes out as recorded, and a line says so where one does not), runs the user study
+    on the recipe's held-out seeds into ``OUT/online_<lobby>`` and writes the record's
+    offline and online results and ``OUT/pretrained.md`` (training as recorded). ``install``
+    copies them back. Resumable like :func:`make_pretrained`.
 
     Raises:
         ValueError: the installed record holds no results to keep (not made by
@@ -329,13 +331,17 @@ def restudy(out: str | os.PathLike[str], online_episodes: int = 100,
     stamps: dict[str, float] = {}
     if _choose_acting(pt, acting_episodes, acting_candidates, progress):
         stamps["acting thresholds"] = time.perf_counter() - t0
+    shipped = pretrained_run(pt)
     t = time.perf_counter()
-    online, tables, ran = _user_study(out, pretrained_run(pt), online_episodes, progress,
-                                      command)
+    offline = _rescore(out, shipped, pretrained_record(pt)["results"], progress, command)
+    stamps["evaluate offline"] = time.perf_counter() - t
+    t = time.perf_counter()
+    online, tables, ran = _user_study(out, shipped, online_episodes, progress, command)
     if ran:
         stamps["user study"] = time.perf_counter() - t
     record = pretrained_record(pt)
     res = record["results"]
+    res["offline"] = offline
     res["online"] = online
     for lob in LOBBIES:
         res["seeds"][lob]["online"] = [SEEDS[lob]["online"],
@@ -349,6 +355,26 @@ def restudy(out: str | os.PathLike[str], online_episodes: int = 100,
         acting_episodes=acting_episodes, seeds=SEEDS, installed=install,
         wall_seconds=time.perf_counter() - t0, stage_seconds=stamps))
     return record
+
+
+def _rescore(out: Path, shipped: Path, results: dict[str, Any], progress: bool, command: str
+             ) -> dict[str, Any]:
+    """The offline rows of ``shipped`` on its recorded test episodes, made again in OUT/data."""
+    offline = {}
+    for lob in LOBBIES:
+        first, last = results["seeds"][lob]["test"]
+        d = out / "data" / f"{lob}_test"
+        check_dataset(out, d, last - first + 1, first)
+        if not (d / "manifest.json").is_file():
+            generate(d, lob, last - first + 1, first, workers=2, resume=d.exists(),
+                     progress=progress, self_memory=True, command=command)
+        offline[lob] = _offline_row(evaluate_run(shipped, d, write=False, progress=progress))
+        recorded = results["offline"][lob]
+        changed = [k for k in recorded if k in offline[lob] and offline[lob][k] != recorded[k]]
+        if changed:
+            print(f"{lob}: the test scores differ from the record's in {', '.join(changed)}"
+                  " (the same weights and seeds; what else changed?)", flush=True)
+    return offline
 
 
 def _f(x: Any) -> str:
@@ -401,8 +427,8 @@ def report(record: dict[str, Any], tables: dict[str, str], command: str) -> str:
         "cores" + _resumed_text(tr.get("command"), made_by)
         + f": generating the data {res['generate_seconds'] / 60:.0f}"
         f" min, training {tr['wall_seconds'] / 60:.0f} min, then the scoring below."
-        + (f" Its acting thresholds and user study were made again by `{res['restudied_by']}`"
-           " (the weights and the offline results as they were)." if restudied else "")
+        + (f" Its acting thresholds, test scores and user study were made again by "
+           f"`{res['restudied_by']}` (the same weights and test episodes)." if restudied else "")
         + " `make pretrained` re-makes it from nothing with the same seeds.", "",
         f"- **Model**: TFVT, cpu preset (d {record['model_config']['d_model']}, "
         f"{record['model_config']['n_blocks']} blocks), D 512 appearance features, N = "

@@ -117,8 +117,8 @@ def test_the_reports_say_where_the_event_level_loses_greetings():
     assert event_losses({"tp": 1, "n_pred": 1, "n_expert": 1}) == ""  # older record
 
 
-def test_restudy_makes_the_installed_models_user_study_again_and_keeps_the_rest(tmp_path,
-                                                                                 monkeypatch):
+def test_restudy_makes_the_installed_models_study_and_scores_again_and_keeps_the_rest(
+        tmp_path, monkeypatch, capsys):
     import json
     import shutil
 
@@ -136,6 +136,9 @@ def test_restudy_makes_the_installed_models_user_study_again_and_keeps_the_rest(
     for lob in recipe.LOBBIES:  # as a record made before the acting thresholds existed
         record["thresholds"].pop(f"acting:{lob}", None)
     record.pop("acting_choice", None)
+    for lob in recipe.LOBBIES:  # two test episodes per lobby to score again (the record: 60)
+        first = recipe.SEEDS[lob]["test"]
+        record["results"]["seeds"][lob]["test"] = [first, first + 1]
     (weights / f"{WEIGHTS_NAME}.json").write_text(json.dumps(record))
     monkeypatch.setattr(recipe, "WEIGHTS_DIR", weights)
     out = tmp_path / "out"
@@ -144,7 +147,16 @@ def test_restudy_makes_the_installed_models_user_study_again_and_keeps_the_rest(
                                                                "--restudy")
     installed = json.loads((weights / f"{WEIGHTS_NAME}.json").read_text())
     assert installed == json.loads(json.dumps(new))  # (tuples in memory, lists in JSON)
-    assert new["results"]["offline"] == record["results"]["offline"]  # kept as recorded
+    # The test episodes scored again (here 2 of the record's 60: other figures, and a line
+    # says so), now with the event level at the acting thresholds.
+    said = capsys.readouterr().out
+    for lob in recipe.LOBBIES:
+        row = new["results"]["offline"][lob]
+        assert row["acting_threshold"] == new["thresholds"][f"acting:{lob}"]
+        assert row["event_busy_acting"]["n_expert"] == row["event_busy"]["n_expert"] > 0
+        assert row["positives"] != record["results"]["offline"][lob]["positives"]
+        assert f"{lob}: the test scores differ from the record's in" in said
+    assert (out / "data" / "a_lobby_test" / "manifest.json").is_file()
     assert new["results"]["seeds"]["a_lobby"]["online"] == [270_000, 270_000]
     assert new["results"]["online"]["a_lobby"]["TFVT (pretrained)"]["episodes"][0] == 1
     for lob in recipe.LOBBIES:
@@ -153,8 +165,10 @@ def test_restudy_makes_the_installed_models_user_study_again_and_keeps_the_rest(
     assert (weights / f"{WEIGHTS_NAME}.pt").read_bytes() == (
         WEIGHTS_DIR / f"{WEIGHTS_NAME}.pt").read_bytes()
     text = (tmp_path / "docs" / "pretrained.md").read_text()
-    assert "user study were made again by `lobby-sim make-pretrained --restudy`" in text
+    assert "test scores and user study were made again by `lobby-sim make-pretrained " \
+        "--restudy`" in text
     assert "The robot acts (the user study below) at the threshold" in text
+    assert "At the thresholds the robot acts at, event F1 (busy): " in text
     # A finished study is reused only where it was made at the acting threshold: one from
     # before the choice (another threshold in its manifest) is run again when resumed.
     shipped = recipe.pretrained_run(out / "export" / f"{WEIGHTS_NAME}.pt")
