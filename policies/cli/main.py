@@ -987,8 +987,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="only choose the acting thresholds (where the record has none), score "
                         "the recorded test episodes and run the user study of the installed "
                         "model again, keeping its weights and training (e.g. after the "
-                        "simulated responses changed; about 15 minutes, 45 when the thresholds "
-                        "are chosen)")
+                        "simulated responses changed; about 6 minutes on 2 cores, 35 when the "
+                        "thresholds are chosen)")
     p.add_argument("--install", action="store_true",
                    help="copy the files into policies/weights/ and the report to docs/")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
