@@ -160,13 +160,10 @@ def make_pretrained(out: str | os.PathLike[str], episodes: int = EPISODES,
     for lob in LOBBIES:
         data[lob] = {}
         for split, n in (("train", episodes), ("test", test_episodes)):
-            d = out / "data" / f"{lob}_{split}"
             t = time.perf_counter()
-            if not (d / "manifest.json").is_file():
-                generate(d, lob, n, SEEDS[lob][split], workers=2, resume=d.exists(),
-                         progress=progress, self_memory=True, command=command)
+            data[lob][split] = _dataset(out, lob, split, n, SEEDS[lob][split], progress,
+                                        command)
             stamps[f"generate {lob} {split}"] = time.perf_counter() - t
-            data[lob][split] = d
     run = out / "run"
     t = time.perf_counter()
     if not (run / "manifest.json").is_file():
@@ -357,17 +354,27 @@ def restudy(out: str | os.PathLike[str], online_episodes: int = 100,
     return record
 
 
+def _dataset(out: Path, lobby: str, split: str, episodes: int, first_seed: int, progress: bool,
+             command: str) -> Path:
+    """OUT/data/<lobby>_<split>, ``episodes`` expert episodes from ``first_seed``.
+
+    Made (an interrupted one finished) unless already there; the caller checks its settings.
+    """
+    d = out / "data" / f"{lobby}_{split}"
+    if not (d / "manifest.json").is_file():
+        generate(d, lobby, episodes, first_seed, workers=2, resume=d.exists(),
+                 progress=progress, self_memory=True, command=command)
+    return d
+
+
 def _rescore(out: Path, shipped: Path, results: dict[str, Any], progress: bool, command: str
              ) -> dict[str, Any]:
     """The offline rows of ``shipped`` on its recorded test episodes, made again in OUT/data."""
     offline = {}
     for lob in LOBBIES:
         first, last = results["seeds"][lob]["test"]
-        d = out / "data" / f"{lob}_test"
-        check_dataset(out, d, last - first + 1, first)
-        if not (d / "manifest.json").is_file():
-            generate(d, lob, last - first + 1, first, workers=2, resume=d.exists(),
-                     progress=progress, self_memory=True, command=command)
+        check_dataset(out, out / "data" / f"{lob}_test", last - first + 1, first)
+        d = _dataset(out, lob, "test", last - first + 1, first, progress, command)
         offline[lob] = _offline_row(evaluate_run(shipped, d, write=False, progress=progress))
         recorded = results["offline"][lob]
         changed = [k for k in recorded if k in offline[lob] and offline[lob][k] != recorded[k]]

@@ -203,7 +203,11 @@ def test_the_report_gives_the_event_level_at_the_acting_thresholds_it_was_scored
     shipped = json.loads((WEIGHTS_DIR / f"{WEIGHTS_NAME}.json").read_text())
     tables = {lob: "" for lob in recipe.LOBBIES}
     line = "At the thresholds the robot acts at, event F1 (busy): "
-    assert line not in recipe.report(shipped, tables, "cmd")  # a record from before
+    before = copy.deepcopy(shipped)  # a record from before it was kept
+    for lob in recipe.LOBBIES:
+        for key in ("acting_threshold", "event_busy_acting"):
+            before["results"]["offline"][lob].pop(key, None)
+    assert line not in recipe.report(before, tables, "cmd")
     record = copy.deepcopy(shipped)
     res = {"threshold": 0.86, "positives": 10, "negatives": 90,
            "trigger_only": {"precision": 0.8, "recall": 0.7, "f1": 0.75, "ap": 0.8, "ar": 0.9},
