@@ -93,6 +93,8 @@ LR_SCHEDULE = "cosine"
 
 
 _EVENT_KEYS = ("precision", "recall", "f1", *EVENT_COUNTS)
+_ACTING_KEYS = ("acting_threshold", "event_busy_acting")
+"""The offline row's keys that depend on the acting threshold."""
 
 
 def _offline_row(res: dict[str, Any]) -> dict[str, Any]:
@@ -313,9 +315,13 @@ def restudy(out: str | os.PathLike[str], online_episodes: int = 100,
     for lob in LOBBIES:
         check_study(out, out / f"online_{lob}", online_episodes, SEEDS[lob]["online"])
     installed = WEIGHTS_DIR / f"{WEIGHTS_NAME}.json"
-    if "results" not in pretrained_record(installed.with_suffix(".pt")):
+    results = pretrained_record(installed.with_suffix(".pt")).get("results")
+    if results is None:
         raise ValueError(f"{installed}: no results to keep (expected a record made by "
                          "make-pretrained)")
+    for lob in LOBBIES:  # before any work, as the user studies above
+        first, last = results["seeds"][lob]["test"]
+        check_dataset(out, out / "data" / f"{lob}_test", last - first + 1, first)
     export = out / "export"
     pt = export / f"{WEIGHTS_NAME}.pt"
     if not pt.is_file():  # the .json last: a copy interrupted in between is made again
@@ -369,15 +375,19 @@ def _dataset(out: Path, lobby: str, split: str, episodes: int, first_seed: int, 
 
 def _rescore(out: Path, shipped: Path, results: dict[str, Any], progress: bool, command: str
              ) -> dict[str, Any]:
-    """The offline rows of ``shipped`` on its recorded test episodes, made again in OUT/data."""
+    """The offline rows of ``shipped`` on its recorded test episodes, made again in OUT/data.
+
+    The caller has checked that OUT/data holds no other episodes.
+    """
     offline = {}
     for lob in LOBBIES:
         first, last = results["seeds"][lob]["test"]
-        check_dataset(out, out / "data" / f"{lob}_test", last - first + 1, first)
         d = _dataset(out, lob, "test", last - first + 1, first, progress, command)
         offline[lob] = _offline_row(evaluate_run(shipped, d, write=False, progress=progress))
         recorded = results["offline"][lob]
-        changed = [k for k in recorded if k in offline[lob] and offline[lob][k] != recorded[k]]
+        # The figures that do not depend on the acting threshold (which may be chosen anew).
+        changed = [k for k in recorded if k not in _ACTING_KEYS and k in offline[lob]
+                   and offline[lob][k] != recorded[k]]
         if changed:
             print(f"{lob}: the test scores differ from the record's in {', '.join(changed)}"
                   " (the same weights and seeds; what else changed?)", flush=True)
