@@ -404,8 +404,13 @@ class World:
         return n, np.array((-n[1], n[0]))
 
     def _portal_point(self, portal, inward: float, lateral: float = 0.0) -> np.ndarray:
+        """The point ``inward`` [m] into the lobby and ``lateral`` [m] along a portal's wall."""
+        # In Python floats: the same IEEE operations as on the (2,) arrays, in the same order,
+        # without numpy's per-call cost (a waiting party asks every substep).
         n, t = self._portal_frame(portal)
-        return np.array(portal.center, float) + inward * n + lateral * t
+        (cx, cy), (nx, ny), (tx, ty) = portal.center, n.tolist(), t.tolist()
+        return np.array((float(cx) + inward * nx + lateral * tx,
+                         float(cy) + inward * ny + lateral * ty))
 
     def _choose_exit(self, entry: str, intention: str) -> str:
         portals = self.cfg.lobby.portals
@@ -444,7 +449,10 @@ class World:
         return list(range(first, self._next_id)) if ok else []
 
     def _spawn_party(self, intention: str, portal_index: int) -> bool:
-        """Add a party at a portal; False (try later) if the doorway is occupied."""
+        """Add a party at a portal; False (try later) if the doorway is occupied.
+
+        Called right after :meth:`_sync_to_peds` (the objects and the arrays agree).
+        """
         cfg, rng = self.cfg, self.rng
         portal = cfg.lobby.portals[portal_index]
         size = int(rng.integers(cfg.arrivals.group_size[0], cfg.arrivals.group_size[1] + 1)) \
@@ -461,11 +469,12 @@ class World:
                 n_row = min(per_row, size - row * per_row)
                 lat = 0.0 if n_row == 1 else -half + 2 * half * col / (n_row - 1)
                 spots.append(self._portal_point(portal, 0.45 + 0.6 * row, lat))
-        r = cfg.pedestrians.radius
-        for s in spots:
-            for p in self.peds:
-                if float(np.linalg.norm(p.position - s)) < 2 * r + 0.1:
-                    return False
+        # Both callers sync the objects first, so the arrays hold the positions, unless this
+        # call follows another's new arrivals (not in the arrays until they are rebuilt).
+        aligned = self._pos.shape[0] == len(self.peds)
+        positions = self._pos if aligned else np.array([p.pos for p in self.peds])
+        if self.peds and _doorway_taken(positions, spots, 2 * cfg.pedestrians.radius + 0.1):
+            return False
         group_id = -1
         if intention == "group":
             group_id = self._next_group
@@ -612,9 +621,20 @@ class World:
                                         np.intp)
         self._native_count = len(native)
         self._dirty = True
+        self._objects_current = False
 
     def _sync_to_peds(self) -> None:
-        """Copy the array state onto the Pedestrian objects (before behaviours read them)."""
+        """Copy the array state onto the Pedestrian objects (before behaviours read them).
+
+        Nothing to do when no array has been replaced since the last copy (arrays are only ever
+        replaced, never written in place, and nothing but this writes those object fields). A
+        party waiting at a doorway asks for a copy every substep, while the arrays change once a
+        steering period (every other substep at 20 Hz), and a behaviour tick often follows an
+        arrival's copy within the same substep.
+        """
+        if self._objects_current:
+            return
+        self._objects_current = True
         # tolist() gives the Python floats and ints that float() and int() of each element give.
         rows = zip(self.peds, self._body_yaw.tolist(), self._head_yaw.tolist(),
                    self._walked.tolist(), self._walk_time.tolist(), self._turns.tolist(),
@@ -686,6 +706,7 @@ class World:
     def _read_bodies(self) -> None:
         if self.peds:
             self._pos, self._vel = self._body_state()
+            self._objects_current = False
 
     def _body_state(self) -> tuple[np.ndarray, np.ndarray]:
         """(P, 2) positions and velocities read from pymunk, in ``self.peds`` order."""
@@ -824,6 +845,24 @@ class World:
 
 # -----------------------------------------------------------------------------------------
 # several worlds at once
+
+
+def _doorway_taken(positions: np.ndarray, spots: Sequence[np.ndarray], limit: float) -> bool:
+    """Whether a pedestrian at ``positions`` (P, 2) [m] stands closer than ``limit`` [m] to a spot.
+
+    The same answer as ``float(np.linalg.norm(p - s)) < limit`` over every pair, which is what
+    it replaces: with 100 pedestrians and a party waiting at a busy doorway (retried every
+    substep), that loop was half of a lobby-step. All pairs at once, the sum of squares can
+    round differently from ``norm``'s dot product in the last bit, so the few pairs within
+    1e-9 m of the limit are decided by ``norm`` itself: the outcome, and so every episode, is
+    bit for bit the loop's.
+    """
+    d = positions[None, :, :] - np.asarray(spots, np.float64)[:, None, :]  # (S, P, 2)
+    dist = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
+    if bool((dist < limit - 1e-9).any()):
+        return True
+    near = np.argwhere(np.abs(dist - limit) <= 1e-9)
+    return any(float(np.linalg.norm(d[k, i])) < limit for k, i in near)
 
 
 def step_worlds(worlds: Sequence[World], dt: float) -> None:
@@ -982,4 +1021,5 @@ def update_poses_worlds(worlds: Sequence[World]) -> None:
     for w, n in zip(worlds, counts):
         for name, values in zip(_POSE_STATE, state):
             setattr(w, name, values if one else values[start:start + n])
+        w._objects_current = False
         start += n

@@ -309,3 +309,21 @@ def test_three_hours_without_error_or_growth():
             assert len(world.space.bodies) == len(world.peds) < 60
     assert not any(r.forced_out for r in world.records.values())
     assert math.isfinite(world.time)
+
+
+def test_doorway_check_answers_as_the_per_pair_norm():
+    """``_doorway_taken`` (all pairs at once) says what ``norm(p - s) < limit`` over the pairs
+    says, also for pedestrians a rounding error away from the limit."""
+    from lobby_sim.world import _doorway_taken
+
+    rng = np.random.default_rng(0)
+    limit = 0.9
+    for trial in range(300):
+        spots = [rng.uniform(0, 3, 2) for _ in range(int(rng.integers(1, 4)))]
+        positions = rng.uniform(0, 3, (int(rng.integers(1, 30)), 2))
+        if trial % 2:  # one pedestrian on the limit of a spot, give or take an ulp
+            ang = rng.uniform(0, 2 * math.pi)
+            on = spots[0] + limit * np.array((math.cos(ang), math.sin(ang)))
+            positions[0] = on + rng.integers(-2, 3, 2) * np.spacing(on)
+        loop = any(float(np.linalg.norm(p - s)) < limit for s in spots for p in positions)
+        assert _doorway_taken(positions, spots, limit) == loop

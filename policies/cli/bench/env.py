@@ -3,7 +3,8 @@
 At 10/30/100 pedestrians, in one run: the single env in one process, ``gymnasium.make_vec``
 with 2 async workers (Gymnasium's own, observations pickled through pipes), the native vector
 env (:mod:`envs.vector`) with B lobbies in one process, the same B over 2 worker processes with
-shared-memory observations, and PySocialForce (the optional ``bench`` extra) stepping the same
+shared-memory observations (timed in turns with the 1-process env, for a ratio this noisy
+machine does not blur), and PySocialForce (the optional ``bench`` extra) stepping the same
 number of pedestrians for the same simulated time. Also dataset generation with expert labels.
 
 Also the native env with its worlds stepped one by one against together (``step_worlds``).
@@ -142,6 +143,48 @@ def worlds_together_rates(n: int, num_envs: int, rounds: int = 4, steps: int = 2
     return best[0], best[1]
 
 
+def process_scaling(n: int, num_envs: int, rounds: int = 5, steps: int = 16
+                    ) -> tuple[float, float, float]:
+    """The native env's B lobbies in 1 process against the same B over 2, timed in turns.
+
+    Separate measurements minutes apart differ by up to a third on this shared machine
+    (docs/benchmarks.md), which is as large as the effect measured; here both envs live side by
+    side and take turns, ``steps`` random-action steps each turn, so that each round's ratio
+    compares the same minutes.
+
+    Returns:
+        (median lobby-steps/s in 1 process, median over 2 processes, median of the rounds'
+        ratios 2 / 1).
+    """
+    from envs.vector import LobbyVectorEnv
+    from envs.vector_processes import ProcessLobbyVectorEnv
+
+    # The workers first: forked from a parent that does not yet hold the other env's lobbies.
+    two = ProcessLobbyVectorEnv(num_envs, processes=2, copy=False, **env_kwargs(n))
+    one = LobbyVectorEnv(num_envs, copy=False, **env_kwargs(n))
+    rates: list[list[float]] = [[], []]
+    try:
+        for vec in (one, two):
+            vec.reset(seed=0)
+        vec_space = one.action_space
+        vec_space.seed(0)
+        actions = [vec_space.sample() for _ in range(steps)]
+        for vec in (one, two):  # one warm-up turn each (first steps allocate)
+            for a in actions[:4]:
+                vec.step(a)
+        for _ in range(rounds):
+            for k, vec in enumerate((one, two)):
+                t0 = time.perf_counter()
+                for a in actions:
+                    vec.step(a)
+                rates[k].append(steps * num_envs / (time.perf_counter() - t0))
+    finally:
+        one.close()
+        two.close()
+    ratios = [b / a for a, b in zip(*rates)]
+    return (float(np.median(rates[0])), float(np.median(rates[1])), float(np.median(ratios)))
+
+
 GENERATION_SETUPS = (("1 process, one episode at a time", {"lobbies": 1}),
                      ("1 process, 8 lobbies per task", {"lobbies": 8}),
                      ("2 processes, 4 lobbies per task", {"lobbies": 4, "workers": 2}))
@@ -182,10 +225,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
         sizes = [b for b in args.batches if b * n <= MAX_LOBBY_PEDESTRIANS] or [
             min(args.batches)]
         batch = {b: batched(n, b, args.seconds) for b in sizes}
-        procs = batched(n, sizes[-1], args.seconds, processes=2) if sizes[-1] >= 2 else None
+        # The 2-process figure from the turns beside the 1-process env (its ratio is robust).
+        scaling = process_scaling(n, sizes[-1]) if sizes[-1] >= 2 else None
+        procs = scaling[1] if scaling else None
         peer = pysocialforce(n, sim_seconds=30.0)
         rows.append({"n": n, "present": present, "single": rate, "vec2": vec, "batch": batch,
-                     "procs": procs, "procs_b": sizes[-1], "psf": peer})
+                     "procs": procs, "procs_b": sizes[-1], "scaling": scaling, "psf": peer})
     together = {n: worlds_together_rates(n, 32) for n in args.counts}
     gen = generation_rates()
     print(f"baseline: {base / 1e3:.0f} k small numpy ops/s (same process)\n")
@@ -205,6 +250,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
         psf = (f"{r['psf'][0]:.0f} | {best / r['psf'][0]:.2f}" if r["psf"]
                else "not installed | -")
         print(f"| {r['n']} | {r['present']:.1f} | {one:.0f} | {vec} | {bat} | {procs} | {psf} |")
+    print("\nThe native env's B lobbies in 1 process and over 2 worker processes, side by side "
+          "and timed in turns (5 rounds of 16 steps; medians; lobby-steps/s):\n")
+    print("| pedestrians | B | 1 process | 2 processes | x (median of the rounds' ratios) |")
+    print("|---:|---:|---:|---:|---:|")
+    for r in rows:
+        if r["scaling"]:
+            a, b, x = r["scaling"]
+            print(f"| {r['n']} | {r['procs_b']} | {a:.0f} | {b:.0f} | {x:.2f} |")
     print("\nThe native env at B 32 (1 process, NULL actions), its worlds stepped one by one and "
           "together (`step_worlds`), timed in turns (lobby-steps/s):\n")
     print("| pedestrians | worlds one by one | together | x |")
