@@ -180,7 +180,11 @@ def carried_objects(
     A phone is an object only while raised (held up for a photo or at the ear for a call).
     """
     owner, cls, pos, z, size = [], [], [], [], []
-    for p, (px, py), byaw, hyaw in zip(peds, positions, body_yaw, head_yaw):
+    # Python floats (tolist): the same IEEE arithmetic as numpy's scalars, at a fraction of
+    # their cost per operation.
+    rows = zip(peds, np.asarray(positions).tolist(), np.asarray(body_yaw).tolist(),
+               np.asarray(head_yaw).tolist())
+    for p, (px, py), byaw, hyaw in rows:
         c, s = math.cos(byaw), math.sin(byaw)
         items = list(p.carries)
         if p.has_tie:

@@ -179,6 +179,7 @@ class World:
         self._next_id = 1
         self._next_group = 1
         self._forced_attributes: dict[str, Any] = {}
+        self._portal_frames: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {}
         self._portal_arrival_p = self._normalised([p.arrival_weight for p in cfg.lobby.portals])
         self._mix_names = [k for k in INTENTIONS if cfg.arrivals.intention_mix.get(k, 0) > 0]
         self._mix_p = self._normalised([cfg.arrivals.intention_mix[k] for k in self._mix_names])
@@ -389,26 +390,29 @@ class World:
     def _portal(self, name: str):
         return next(p for p in self.cfg.lobby.portals if p.name == name)
 
-    def _portal_frame(self, portal) -> tuple[np.ndarray, np.ndarray]:
-        """(inward normal, tangent) of a portal's wall."""
-        lob = self.cfg.lobby
-        x, y = portal.center
-        if abs(x) < 1e-6:
-            n = np.array((1.0, 0.0))
-        elif abs(x - lob.width) < 1e-6:
-            n = np.array((-1.0, 0.0))
-        elif abs(y) < 1e-6:
-            n = np.array((0.0, 1.0))
-        else:
-            n = np.array((0.0, -1.0))
-        return n, np.array((-n[1], n[0]))
+    def _portal_frame(self, portal) -> tuple[tuple[float, float], tuple[float, float]]:
+        """(inward normal, tangent) of a portal's wall, as float pairs (cached per portal)."""
+        frame = self._portal_frames.get(portal.name)
+        if frame is None:
+            lob = self.cfg.lobby
+            x, y = portal.center
+            if abs(x) < 1e-6:
+                n = (1.0, 0.0)
+            elif abs(x - lob.width) < 1e-6:
+                n = (-1.0, 0.0)
+            elif abs(y) < 1e-6:
+                n = (0.0, 1.0)
+            else:
+                n = (0.0, -1.0)
+            frame = self._portal_frames[portal.name] = (n, (-n[1], n[0]))
+        return frame
 
     def _portal_point(self, portal, inward: float, lateral: float = 0.0) -> np.ndarray:
         """The point ``inward`` [m] into the lobby and ``lateral`` [m] along a portal's wall."""
-        # In Python floats: the same IEEE operations as on the (2,) arrays, in the same order,
+        # In Python floats: the same IEEE operations as on (2,) arrays, in the same order,
         # without numpy's per-call cost (a waiting party asks every substep).
-        n, t = self._portal_frame(portal)
-        (cx, cy), (nx, ny), (tx, ty) = portal.center, n.tolist(), t.tolist()
+        (nx, ny), (tx, ty) = self._portal_frame(portal)
+        cx, cy = portal.center
         return np.array((float(cx) + inward * nx + lateral * tx,
                          float(cy) + inward * ny + lateral * ty))
 
@@ -636,11 +640,13 @@ class World:
             return
         self._objects_current = True
         # tolist() gives the Python floats and ints that float() and int() of each element give.
-        rows = zip(self.peds, self._body_yaw.tolist(), self._head_yaw.tolist(),
-                   self._walked.tolist(), self._walk_time.tolist(), self._turns.tolist(),
-                   self._last_heading.tolist())
-        for i, (p, body, head, walked, walking, turns, lh) in enumerate(rows):
-            p.pos = self._pos[i].copy()
+        # Each position a row of one fresh copy of the array: the values of a copy of its own,
+        # at one copy per call instead of one per pedestrian.
+        rows = zip(self.peds, list(self._pos.copy()), self._body_yaw.tolist(),
+                   self._head_yaw.tolist(), self._walked.tolist(), self._walk_time.tolist(),
+                   self._turns.tolist(), self._last_heading.tolist())
+        for p, pos, body, head, walked, walking, turns, lh in rows:
+            p.pos = pos
             p.body_yaw, p.head_yaw = body, head
             p.distance_walked, p.time_walking, p.heading_changes = walked, walking, turns
             p.last_heading = None if math.isnan(lh) else lh
