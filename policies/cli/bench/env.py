@@ -187,11 +187,15 @@ def process_scaling(n: int, num_envs: int, rounds: int = 5, steps: int = 16
 
 GENERATION_SETUPS = (("1 process, one episode at a time", {"lobbies": 1}),
                      ("1 process, 8 lobbies per task", {"lobbies": 8}),
-                     ("2 processes, 4 lobbies per task", {"lobbies": 4, "workers": 2}))
+                     ("2 processes, 8 lobbies per task", {"lobbies": 8, "workers": 2}))
 """How ``generation_rates`` runs the same job: (label, ``generate`` keyword arguments)."""
 
+GENERATION_EPISODES = 32
+"""Episodes of the timed job: two tasks per process. With 8 (one task per process, as before
+2026-12-22), the 2 processes spent most of the job starting and read slower than one."""
 
-def generation_rates(episodes: int = 8, rounds: int = 2) -> dict[str, float]:
+
+def generation_rates(episodes: int = GENERATION_EPISODES, rounds: int = 2) -> dict[str, float]:
     """Steps per second of ``generate`` (a_lobby, expert labels, D 512) per setup.
 
     The best of ``rounds``; the setups run in turns, so that each sees the same machine load.
@@ -264,7 +268,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print("|---:|---:|---:|---:|")
     for n, (alone, both) in together.items():
         print(f"| {n} | {alone:.0f} | {both:.0f} | {both / alone:.2f} |")
-    print("\nDataset generation with expert labels (a_lobby, 8 episodes, best of 2 in turns):\n")
+    print(f"\nDataset generation with expert labels (a_lobby, {GENERATION_EPISODES} episodes, "
+          "best of 2 in turns):\n")
     print("| setup | steps/s | x one at a time |")
     print("|---|---:|---:|")
     first = next(iter(gen.values()))
