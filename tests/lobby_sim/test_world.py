@@ -327,3 +327,22 @@ def test_doorway_check_answers_as_the_per_pair_norm():
             positions[0] = on + rng.integers(-2, 3, 2) * np.spacing(on)
         loop = any(float(np.linalg.norm(p - s)) < limit for s in spots for p in positions)
         assert _doorway_taken(positions, spots, limit) == loop
+
+
+def test_a_sync_leaves_every_pedestrian_as_the_arrays_say():
+    """``_sync_to_peds`` skips the copy while no array changed: every substep, after it, the
+    objects hold the arrays' values (a writer that forgot to say so would leave them stale)."""
+    cfg = load_scenario("a_lobby", {"arrivals.rate_per_minute": 30.0})
+    world = World(cfg, np.random.default_rng(3))
+    checked = 0
+    for _ in range(600):
+        world.step(DT)
+        world._sync_to_peds()
+        for i, p in enumerate(world.peds[:len(world._pos)]):
+            assert np.array_equal(p.pos, world._pos[i])
+            assert (p.body_yaw, p.head_yaw) == (world._body_yaw[i], world._head_yaw[i])
+            assert (p.distance_walked, p.time_walking) == (world._walked[i],
+                                                           world._walk_time[i])
+            assert p.heading_changes == world._turns[i]
+            checked += 1
+    assert checked > 3000
