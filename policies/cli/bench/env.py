@@ -86,8 +86,12 @@ def _vector_rate(vec, seconds: float) -> float:
     return best_rate(work, seconds)
 
 
-def pysocialforce(n: int, sim_seconds: float) -> tuple[float, float] | None:
-    """PySocialForce steps/s and simulated s per wall s for ``n`` pedestrians (or None)."""
+def pysocialforce(n: int, sim_seconds: float, repeats: int = 3) -> tuple[float, float] | None:
+    """PySocialForce steps/s and simulated s per wall s for ``n`` pedestrians (or None).
+
+    The best of ``repeats`` runs from the same start, as ``best_rate`` times ours: a single
+    run of 100 pedestrians read 60 steps/s once, against 82-89 in every other run.
+    """
     try:
         import pysocialforce as psf
     except ImportError:
@@ -99,14 +103,17 @@ def pysocialforce(n: int, sim_seconds: float) -> tuple[float, float] | None:
     vel = rng.normal(0, 0.5, (n, 2))
     state = np.concatenate([pos, vel, goal], axis=1)
     obstacles = [[0, 16, 0, 0], [0, 16, 12, 12], [0, 0, 0, 12], [16, 16, 0, 12]]
-    sim = psf.Simulator(state, obstacles=obstacles)
-    dt = float(sim.peds.step_width)
-    sim.step(3)  # numba compiles its kernels on the first steps: keep that out of the timing
-    steps = max(1, int(sim_seconds / dt))
-    t0 = time.perf_counter()
-    sim.step(steps)
-    wall = time.perf_counter() - t0
-    return steps / wall, steps * dt / wall
+    best = (0.0, 0.0)
+    for _ in range(repeats):
+        sim = psf.Simulator(state.copy(), obstacles=obstacles)
+        dt = float(sim.peds.step_width)
+        sim.step(3)  # numba compiles its kernels on the first steps: keep that out of the timing
+        steps = max(1, int(sim_seconds / dt))
+        t0 = time.perf_counter()
+        sim.step(steps)
+        wall = time.perf_counter() - t0
+        best = max(best, (steps / wall, steps * dt / wall))
+    return best
 
 
 def worlds_together_rates(n: int, num_envs: int, rounds: int = 4, steps: int = 24
