@@ -113,8 +113,9 @@ def _offline_row(res: dict[str, Any]) -> dict[str, Any]:
 def _acting_events_text(record: dict[str, Any]) -> str:
     """The event level at each lobby's acting threshold, in words.
 
-    "" where a lobby's offline results lack it, or were scored at another threshold than the
-    one the record now acts at (``--restudy`` chose again and kept the offline results).
+    "" where a lobby's offline results lack it (a record from before it was kept), or were
+    scored at another threshold than the one the record now acts at (one chosen since, e.g. by
+    ``lobby-sim choose-threshold --policy pretrained``).
     """
     offline = record["results"]["offline"]
     rows = {lob: offline[lob] for lob in LOBBIES}

@@ -63,11 +63,16 @@ def vectorised(n: int, seconds: float, workers: int = 2) -> float:
     return rate
 
 
-def batched(n: int, num_envs: int, seconds: float, processes: int = 1) -> float:
-    """Lobby-steps/s of the native vector env: ``num_envs`` lobbies over ``processes``."""
-    vec = gym.make_vec("LobbyGreeting-v0", num_envs=num_envs,
-                       vectorization_mode="vector_entry_point", processes=processes,
-                       copy=False, **env_kwargs(n))
+def native(n: int, num_envs: int, processes: int = 1):
+    """The native vector env as users make it: ``num_envs`` lobbies over ``processes``."""
+    return gym.make_vec("LobbyGreeting-v0", num_envs=num_envs,
+                        vectorization_mode="vector_entry_point", processes=processes,
+                        copy=False, **env_kwargs(n))
+
+
+def batched(n: int, num_envs: int, seconds: float) -> float:
+    """Lobby-steps/s of the native vector env, ``num_envs`` lobbies in this process."""
+    vec = native(n, num_envs)
     rate = _vector_rate(vec, seconds)
     vec.close()
     return rate
@@ -163,12 +168,9 @@ def process_scaling(n: int, num_envs: int, rounds: int = 5, steps: int = 16
         (median lobby-steps/s in 1 process, median over 2 processes, median of the rounds'
         ratios 2 / 1).
     """
-    from envs.vector import LobbyVectorEnv
-    from envs.vector_processes import ProcessLobbyVectorEnv
-
     # The workers first: forked from a parent that does not yet hold the other env's lobbies.
-    two = ProcessLobbyVectorEnv(num_envs, processes=2, copy=False, **env_kwargs(n))
-    one = LobbyVectorEnv(num_envs, copy=False, **env_kwargs(n))
+    two = native(n, num_envs, processes=2)
+    one = native(n, num_envs)
     rates: list[list[float]] = [[], []]
     try:
         for vec in (one, two):
