@@ -449,6 +449,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     m = finetune(args.run, args.scenario, args.steps, args.envs, args.out, seed=args.seed,
                  overrides=_overrides(args.set), bc_coef=args.bc_coef, n_steps=args.n_steps,
                  lr=args.lr, resume=args.resume, trigger_temperature=args.temperature,
+                 action_temperature=args.action_temperature,
                  action_sampling=args.action_sampling, trainable=args.trainable,
                  gamma=args.gamma, gae_lambda=args.gae_lambda, overwrite=args.overwrite,
                  command=_command_line(args), ray=args.ray, envs_per_actor=args.envs_per_actor,
@@ -841,6 +842,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=_positive_float, default=1e-4, help="PPO learning rate")
     p.add_argument("--temperature", type=_positive_float, default=0.5,
                    help="τ of the sampled trigger σ((y - logit H) / τ); H = the run's threshold")
+    p.add_argument("--action-temperature", type=_positive_float, default=1.0,
+                   help="T dividing the log-probabilities of the choice once triggered and the "
+                        "target logits (< 1: sample near the greedy decoding that is deployed)")
     p.add_argument("--action-sampling", choices=("softmax", "category", "greedy"),
                    default="category",
                    help="once triggered: sample the action from the action head, sample its "

@@ -167,11 +167,12 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
              envs_per_actor: int = 1, tensorboard: bool = False,
              vec_env: str = "native", val_every: int = 0, val_episodes: int = 32,
              kl_coef: float = 0.0, kl_target: float | None = None,
-             kl_coef_min: float = 0.0) -> dict[str, Any]:
+             kl_coef_min: float = 0.0, action_temperature: float = 1.0) -> dict[str, Any]:
     """PPO fine-tuning from a BC run; returns the manifest (see the module docstring).
 
     The policy acts at the BC run's operating point H (its max-F1 threshold on validation
     episodes of ``scenario``) and samples its trigger at temperature ``trigger_temperature``
+    and its choice once triggered (and its targets) at ``action_temperature``
     (:mod:`policies.train.ppo_policy`); ``action_sampling`` and ``trainable`` are the policy's
     (:class:`policies.train.ppo_policy.TFVTActorCriticPolicy`); ``gamma`` and ``gae_lambda`` are
     PPO's
@@ -262,6 +263,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
                     policy_kwargs={"bc_checkpoint": str(init), "trigger_threshold": threshold,
                                    "groups": action_groups(library),
                                    "trigger_temperature": trigger_temperature,
+                                   "action_temperature": action_temperature,
                                    "action_sampling": action_sampling,
                                    "trainable": trainable})
     # SB3 saves the policy kwargs the model was made with: without the checkpoint's path, so
@@ -333,6 +335,7 @@ def finetune(bc_run: str | os.PathLike[str], scenario: str, steps: int, n_envs: 
                 "kl_coef": kl_coef, "kl_target": kl_target, "kl_coef_min": kl_coef_min,
                 "kl_coef_final": kl_anchor.coef,
                 "trigger_temperature": trigger_temperature, "action_sampling": action_sampling,
+                "action_temperature": action_temperature,
                 "trainable": trainable, "gamma": gamma, "gae_lambda": gae_lambda},
         "trigger_threshold": threshold,
         "tensorboard": TENSORBOARD_DIR if tensorboard else None,

@@ -75,11 +75,19 @@ class TFVTDistribution(Distribution):
       categories);
     * ``"greedy"``: the greedy decoding's action, certain once triggered (PPO learns only when
       and whom).
+
+    ``action_temperature`` T divides the log-probabilities of the choice once triggered (the
+    category masses' logs, or the action logits) and the target logits: T < 1 samples closer to
+    the greedy decoding (:meth:`mode`, which T does not change), so that what PPO improves is
+    the policy that is deployed, with exploration around it; T = 1 samples the heads as they are.
     """
 
     def __init__(self, out: TFVTOutput, threshold: float = 0.5, temperature: float = 1.0,
-                 groups: ActionGroups | None = None, action_sampling: str = "softmax"):
+                 groups: ActionGroups | None = None, action_sampling: str = "softmax",
+                 action_temperature: float = 1.0):
         super().__init__()
+        if action_temperature <= 0:
+            raise ValueError(f"action_temperature: expected > 0, got {action_temperature}")
         if action_sampling not in ACTION_SAMPLING:
             raise ValueError(f"action_sampling: expected one of {ACTION_SAMPLING}, got "
                              f"{action_sampling!r}")
@@ -98,14 +106,17 @@ class TFVTDistribution(Distribution):
             # Choices: 0 = NULL, 1 + c = category c (NULL's own category id is the last).
             mass = category_mass(self._no_null(), groups)[:, :-1]
             log_act = torch.log(mass.clamp_min(1e-30)).clamp_min(LOG_ZERO)
+            if action_temperature != 1.0:
+                log_act = F.log_softmax(log_act / action_temperature, dim=-1).clamp_min(LOG_ZERO)
         elif action_sampling == "greedy":
             best = self._greedy_action() - 1
             log_act = torch.full_like(out.action_logits[:, 1:], LOG_ZERO).scatter(
                 1, best[:, None], 0.0)
         else:
-            log_act = F.log_softmax(out.action_logits[:, 1:], dim=-1)
+            log_act = F.log_softmax(out.action_logits[:, 1:] / action_temperature, dim=-1)
         self.choice_logp = torch.cat([log_stay[:, None], log_go[:, None] + log_act], dim=1)
-        self.target_logits = out.target_logits
+        # A positive scale keeps each bit's mode (the sign) and sharpens or flattens its sampling.
+        self.target_logits = out.target_logits / action_temperature
         self.target_mask = out.target_mask
         self.trigger_prob = torch.sigmoid(y) * present
 
@@ -365,6 +376,8 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
         trim: TFVT's padding trimming mode.
         trigger_threshold: H, the BC run's operating point on σ(y) (its deterministic policy).
         trigger_temperature: τ of ŷ = σ((y - logit H) / τ) (module docstring).
+        action_temperature: T of the choice once triggered and of the targets
+            (:class:`TFVTDistribution`).
         action_sampling: ``"softmax"``, ``"category"`` or ``"greedy"``
             (:class:`TFVTDistribution`).
         trainable: ``"all"`` (every TFVT weight), ``"heads"``: only the trigger, target and
@@ -386,13 +399,15 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
                  groups: ActionGroups | dict[str, list[int]] | None = None,
                  trim: bool | str = True, trigger_threshold: float = 0.5,
                  trigger_temperature: float = 1.0, action_sampling: str = "softmax",
-                 trainable: str = "all", **kwargs: Any):
+                 trainable: str = "all", action_temperature: float = 1.0, **kwargs: Any):
         if bool(bc_checkpoint) == (tfvt_config is not None):
             raise ValueError("bc_checkpoint / tfvt_config: expected exactly one (the path of a "
                              "TFVT checkpoint, or the config and action_table PPO.load passes)")
         _logit(trigger_threshold)  # validates
         if trigger_temperature <= 0:
             raise ValueError(f"trigger_temperature: expected > 0, got {trigger_temperature}")
+        if action_temperature <= 0:
+            raise ValueError(f"action_temperature: expected > 0, got {action_temperature}")
         # A tuple keeps nn.Module from registering the model before Module.__init__ has run;
         # _build (called by the base __init__) takes it.
         self._bc_model: tuple[TFVT, ...] = ()
@@ -428,6 +443,7 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
         self.trainable = trainable
         self.trigger_threshold = float(trigger_threshold)
         self.trigger_temperature = float(trigger_temperature)
+        self.action_temperature = float(action_temperature)
         self.action_sampling = action_sampling
         kwargs["features_extractor_class"] = PassThrough
         kwargs["ortho_init"] = False  # keep the BC weights as they are
@@ -484,7 +500,8 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
                                  "n_motions": self.tfvt.n_motions},
                 "groups": groups, "trim": self.trim, "trigger_threshold": self.trigger_threshold,
                 "trigger_temperature": self.trigger_temperature,
-                "action_sampling": self.action_sampling, "trainable": self.trainable}
+                "action_sampling": self.action_sampling, "trainable": self.trainable,
+                "action_temperature": self.action_temperature}
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -529,8 +546,7 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
     def _run(self, obs: dict[str, Tensor], enc: SceneEncoding | None = None
              ) -> tuple[TFVTDistribution, Tensor]:
         out = self.tfvt.heads(self._encode(obs) if enc is None else enc)
-        dist = TFVTDistribution(out, self.trigger_threshold, self.trigger_temperature,
-                                self.groups, self.action_sampling)
+        dist = TFVTDistribution(out, *self._distribution_args())
         return dist, self.value_head(out.pooled.detach())
 
     def kl_to(self, reference: TFVT, obs: dict[str, Tensor]) -> Tensor:
@@ -550,9 +566,13 @@ class TFVTActorCriticPolicy(ActorCriticPolicy):
                 enc = self.tfvt.encode(x, trim=self.trim)
                 ref = reference.heads(enc)
             out = self.tfvt.heads(enc)
-        args = (self.trigger_threshold, self.trigger_temperature, self.groups,
-                self.action_sampling)
+        args = self._distribution_args()
         return kl_divergence(TFVTDistribution(out, *args), TFVTDistribution(ref, *args))
+
+    def _distribution_args(self) -> tuple:
+        """:class:`TFVTDistribution`'s arguments after the heads' output."""
+        return (self.trigger_threshold, self.trigger_temperature, self.groups,
+                self.action_sampling, self.action_temperature)
 
     def forward(self, obs, deterministic: bool = False):  # noqa: D102
         # SB3 calls forward() only to collect a step, then hands the same arrays to the

@@ -166,6 +166,37 @@ def test_category_sampling_is_a_distribution_over_categories(checkpoint):
     assert torch.isfinite(dist.entropy()).all()
 
 
+def test_action_temperature_sharpens_sampling_around_an_unchanged_mode(checkpoint):
+    from policies.train.ppo_policy import TFVTDistribution
+
+    _, bc = checkpoint
+    b = 4
+    obs = random_obs(b, persons=3, seed=2)
+    with torch.no_grad():
+        out = bc(obs)
+    args = (0.4, 1.0, GROUPS, "category")
+    plain, sharp = (TFVTDistribution(out, *args, action_temperature=t) for t in (1.0, 0.3))
+    torch.testing.assert_close(sharp.mode(), plain.mode())  # the deployed policy is the same
+    p, q = plain.choice_logp.exp(), sharp.choice_logp.exp()
+    torch.testing.assert_close(q.sum(1), torch.ones(b))
+    torch.testing.assert_close(q[:, 0], p[:, 0])  # the trigger is the trigger temperature's
+    # Once triggered, category c has probability mass_c^(1/T) / sum_k mass_k^(1/T).
+    go = p[:, 1:] / p[:, 1:].sum(1, keepdim=True)
+    want = go ** (1 / 0.3) / (go ** (1 / 0.3)).sum(1, keepdim=True)
+    torch.testing.assert_close(q[:, 1:] / q[:, 1:].sum(1, keepdim=True), want,
+                               rtol=1e-4, atol=1e-6)
+    best = go.argmax(1)
+    assert (want.gather(1, best[:, None]) > go.gather(1, best[:, None])).all()
+    # Each target bit keeps its mode and samples closer to it.
+    pb, qb = torch.sigmoid(plain.target_logits), torch.sigmoid(sharp.target_logits)
+    valid = out.target_mask
+    assert ((pb[valid] >= 0.5) == (qb[valid] >= 0.5)).all()
+    assert ((qb[valid] - 0.5).abs() >= (pb[valid] - 0.5).abs()).all()
+    assert (sharp.entropy() < plain.entropy()).all()
+    with pytest.raises(ValueError, match="action_temperature"):
+        TFVTDistribution(out, *args, action_temperature=0.0)
+
+
 def test_heads_only_policy_keeps_the_transformer_and_critic_off_the_trunk(checkpoint):
     from stable_baselines3 import PPO
 
@@ -365,8 +396,9 @@ def test_policy_zip_loads_after_the_bc_run_and_the_run_moved(tiny_bc_run, tmp_pa
     bc = tmp_path / "bc"
     shutil.copytree(tiny_bc_run, bc)
     out = tmp_path / "ft"
-    finetune(bc, "a_lobby", 32, 1, out, overrides=SMALL, n_steps=32, batch_size=32,
-             checkpoint_every=32, progress=False)
+    m = finetune(bc, "a_lobby", 32, 1, out, overrides=SMALL, n_steps=32, batch_size=32,
+                 checkpoint_every=32, progress=False, action_temperature=0.5)
+    assert m["ppo"]["action_temperature"] == 0.5
     vec = make_vec("a_lobby", 1, 0, SMALL)
     obs = vec.reset()
     want = PPO.load(out / "policy.zip", device="cpu").predict(obs, deterministic=True)[0]
@@ -378,6 +410,7 @@ def test_policy_zip_loads_after_the_bc_run_and_the_run_moved(tiny_bc_run, tmp_pa
     for zip_path in (moved / "policy.zip", next((moved / "checkpoints").glob("*.zip"))):
         again = PPO.load(zip_path, device="cpu")
         assert again.policy.groups is not None  # its categories travel with it
+        assert again.policy.action_temperature == 0.5  # and how it samples
     again = PPO.load(moved / "policy.zip", env=vec, device="cpu")
     np.testing.assert_array_equal(again.predict(obs, deterministic=True)[0], want)
     vec.close()
