@@ -363,6 +363,12 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
     def _reset_world(self) -> None:
         """A fresh world, expert, frame buffer and bookkeeping; the first frame observed."""
         world_rng, self._sensor_rng, self._response_rng, expert_rng = self.np_random.spawn(4)
+        # Per-person streams: each frame's sensor noise from its own generator, keyed by the
+        # frame's index, so that a frame that sees more or fewer people does not shift the
+        # noise of every later one.
+        self._frame_key = (int(self._sensor_rng.integers(2**63))
+                           if self.cfg.episode.random_streams == "per_person" else None)
+        self._frames_seen = 0
         self.world = World(self.cfg, world_rng, warmup=self.warmup)
         self.expert = ScriptedExpert(self.library, expert_rng, self.cfg.sensor.max_tokens)
         sen = self.cfg.sensor
@@ -404,7 +410,8 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
             seen = target_slots & (frame.mask == 1) & (frame.classes == CLASS_PERSON)
             self.memory.start_action(frame.features[seen], snap.time)
         self.world.start_robot_action(action_id, targets, self.library.duration(action_id))
-        self._responses = self.responses.respond(snap, action_id, targets, self._response_rng)
+        self._responses = self.responses.respond(snap, action_id, targets, self._response_rng,
+                                                 self._own_response_rng)
         for r in self._responses:
             self.world.apply_response(r.ped_id, r.kind)
             self._note_response(r, snap.time)
@@ -486,16 +493,28 @@ class LobbyGreetingEnv(gym.Env[ObsDict, ActionArray]):
             raise ValueError("action[1:]: expected target bits of 0 or 1")
         return int(a[0]), bits.astype(bool)
 
+    def _own_response_rng(self, ped_id: int) -> np.random.Generator | None:
+        """The person's own response stream (per-person streams), else None."""
+        ped = self.world.pedestrian(ped_id)
+        return None if ped is None else ped.response_rng
+
+    def frame_rng(self) -> np.random.Generator:
+        """The generator of the next frame's sensor noise (the vector env asks it too)."""
+        if self._frame_key is None:
+            return self._sensor_rng
+        return np.random.default_rng([self._frame_key, self._frames_seen])
+
     def _observe(self) -> None:
         snap = self.world.snapshot()
-        self._take_frame(snap, self.sensor.observe(snap, self._sensor_rng))
+        self._take_frame(snap, self.sensor.observe(snap, self.frame_rng()))
 
     def _take_frame(self, snap: WorldSnapshot, frame: TokenFrame) -> None:
-        """Take in the frame the sensor made of ``snap`` with this env's ``_sensor_rng``.
+        """Take in the frame the sensor made of ``snap`` with :meth:`frame_rng`.
 
         It goes into the frame rings, self-memory, the visitors' bookkeeping and the expert.
         """
         self.last_snapshot, self.last_frame = snap, frame
+        self._frames_seen += 1
         # A ring buffer of frames: writing one frame costs one frame, not a shift of N.
         slot = self._head
         self._features[slot] = frame.features

@@ -360,7 +360,7 @@ class LobbyVectorEnv(PerLobbyVectorEnv):
         for members in groups.values():
             envs = [self.envs[i] for i in members]
             snaps = [env.world.snapshot() for env in envs]
-            frames = observe_many(envs[0].sensor, snaps, [env._sensor_rng for env in envs])
+            frames = observe_many(envs[0].sensor, snaps, [env.frame_rng() for env in envs])
             for env, snap, frame in zip(envs, snaps, frames):
                 env._take_frame(snap, frame)
 

@@ -262,6 +262,10 @@ class RewardConfig:
     no_target: float = -0.3
 
 
+RANDOM_STREAMS = ("shared", "per_person")
+"""Layouts of an episode's random streams (:attr:`EpisodeConfig.random_streams`)."""
+
+
 @dataclass(frozen=True)
 class EpisodeConfig:
     """Clocks of an episode.
@@ -271,12 +275,23 @@ class EpisodeConfig:
         sim_hz: physics rate [Hz].
         policy_hz: decision rate [Hz] (the paper's frames are 250 ms apart).
         start_hour: (min, max) hour of day at the start, sampled per episode [h].
+        random_streams: how an episode's randomness is laid out (:data:`RANDOM_STREAMS`).
+            ``"shared"``: one stream for the world (arrivals, attributes, every behaviour's
+            choices), one for all responses, one for the sensor, each drawn in order, so a
+            robot decision that changes one draw shifts all later ones. ``"per_person"``
+            (common random numbers): arrivals have their own stream, each party and each
+            person theirs (behaviour and responses), and each frame's sensor noise is keyed
+            by the frame's index. Two policies run on one seed then meet the same visitors,
+            who do and answer the same wherever the policies' decisions agree; a paired
+            comparison sees the decisions' effect, not a re-drawn episode. The episodes'
+            distribution is the same either way; the seed-to-episode map is not.
     """
 
     seconds: float = 60.0
     sim_hz: int = 20
     policy_hz: int = 4
     start_hour: Vec2 = (8.0, 19.0)
+    random_streams: str = "shared"
 
 
 @dataclass(frozen=True)
@@ -379,6 +394,8 @@ def _unknown(prefix: str, name: Any, choices: typing.Iterable[Any], what: str = 
 def validate(cfg: ScenarioConfig) -> None:
     """Check the values that types alone cannot; raise :class:`ConfigError` naming the field."""
     lob, rob = cfg.lobby, cfg.robot
+    if cfg.episode.random_streams not in RANDOM_STREAMS:
+        _fail("episode.random_streams", " or ".join(RANDOM_STREAMS), cfg.episode.random_streams)
     for name in ("width", "depth"):
         if not getattr(lob, name) > 2.0:
             _fail(f"lobby.{name}", "a size > 2 m", getattr(lob, name))

@@ -20,7 +20,6 @@ class WorldView(Protocol):
     """What a behaviour may ask of the world."""
 
     time: float
-    rng: np.random.Generator
     robot_xy: np.ndarray
     robot_yaw: float
 
@@ -30,14 +29,14 @@ class WorldView(Protocol):
     def poi_positions(self) -> list[np.ndarray]:
         """Positions of the points of interest [m]."""
 
-    def random_waiting_spot(self) -> np.ndarray:
-        """A free spot in the waiting area [m]."""
+    def random_waiting_spot(self, rng: np.random.Generator) -> np.ndarray:
+        """A free spot in the waiting area [m], drawn from ``rng``."""
 
-    def photo_spot(self) -> np.ndarray:
-        """A spot in front of the robot at the scenario's photo distance [m]."""
+    def photo_spot(self, rng: np.random.Generator) -> np.ndarray:
+        """A spot in front of the robot at the scenario's photo distance [m], from ``rng``."""
 
-    def service_spot(self) -> np.ndarray:
-        """A spot about 1 m in front of the robot [m]."""
+    def service_spot(self, rng: np.random.Generator) -> np.ndarray:
+        """A spot about 1 m in front of the robot [m], drawn from ``rng``."""
 
     def group_members(self, group_id: int) -> list[Pedestrian]:
         """The pedestrians of party ``group_id`` still present."""
@@ -149,7 +148,7 @@ class Behaviour:
             kind: "engage" (stop and interact for a while), "acknowledge" (look, nod, go on),
                 "ignore" (nothing) or "annoyed" (speed up and veer away from the robot).
         """
-        rng = world.rng
+        rng = ped.rng
         ped.greeted_count += 1
         if kind == "engage":
             ped.engaged = True
@@ -207,7 +206,7 @@ class Passing(Behaviour):
 
     def __init__(self, ped: Pedestrian, world: WorldView):
         super().__init__(ped, world)
-        rng = world.rng
+        rng = ped.rng
         self.glances = (not ped.hurried) and rng.random() < 0.5
         self.glance_at = -1.0
         if ped.hurried and rng.random() < 0.3:
@@ -237,8 +236,8 @@ class PhotoTaking(Behaviour):
 
     def __init__(self, ped: Pedestrian, world: WorldView):
         super().__init__(ped, world)
-        self.spot = world.photo_spot()
-        self.pose_seconds = float(world.rng.uniform(4.0, 8.0))
+        self.spot = world.photo_spot(ped.rng)
+        self.pose_seconds = float(ped.rng.uniform(4.0, 8.0))
         self.go(ped, self.spot, ped.preferred_speed * 0.9)
 
     def plan(self, ped: Pedestrian, world: WorldView, dt: float) -> None:  # noqa: D102
@@ -276,7 +275,7 @@ class Lost(Behaviour):
 
     def __init__(self, ped: Pedestrian, world: WorldView):
         super().__init__(ped, world)
-        rng = world.rng
+        rng = ped.rng
         pois = world.poi_positions()
         k = int(rng.integers(2, 5))
         order = rng.permutation(len(pois))[:k]
@@ -303,7 +302,7 @@ class Lost(Behaviour):
         self.go(ped, self.route.pop(0), self.speed, "walk")
 
     def plan(self, ped: Pedestrian, world: WorldView, dt: float) -> None:  # noqa: D102
-        rng = world.rng
+        rng = ped.rng
         if ped.phase == "walk":
             # Looks around while walking.
             ped.head_offset = 0.7 * math.sin(1.3 * self.timer)
@@ -355,8 +354,8 @@ class Approaching(Behaviour):
 
     def __init__(self, ped: Pedestrian, world: WorldView):
         super().__init__(ped, world)
-        self.spot = world.service_spot()
-        self.patience = float(world.rng.uniform(8.0, 20.0))
+        self.spot = world.service_spot(ped.rng)
+        self.patience = float(ped.rng.uniform(8.0, 20.0))
         self.go(ped, self.spot, ped.preferred_speed * 0.9)
 
     def plan(self, ped: Pedestrian, world: WorldView, dt: float) -> None:  # noqa: D102
@@ -386,8 +385,8 @@ class Waiting(Behaviour):
 
     def __init__(self, ped: Pedestrian, world: WorldView):
         super().__init__(ped, world)
-        rng = world.rng
-        self.spot = world.random_waiting_spot()
+        rng = ped.rng
+        self.spot = world.random_waiting_spot(ped.rng)
         self.stay = float(rng.uniform(30.0, 90.0))
         self.sits = rng.random() < 0.6
         self.on_phone = rng.random() < 0.6
@@ -397,7 +396,7 @@ class Waiting(Behaviour):
         if ped.phase == "walk":
             if _reached(ped, self.spot, 0.5):
                 self.stand(ped, _yaw_to(ped.position, world.robot_xy) + float(
-                    world.rng.uniform(-1.0, 1.0)), "wait")
+                    ped.rng.uniform(-1.0, 1.0)), "wait")
                 self.timer = 0.0
                 ped.sitting = self.sits
         elif ped.phase == "wait":
@@ -559,7 +558,7 @@ class GroupMember(Behaviour):
         self.plan_ = plan
         self.index = index
         """The member's place in the party's arrival order (which mate it talks to)."""
-        self.talk_timer = float(world.rng.uniform(0.0, 4.0))
+        self.talk_timer = float(ped.rng.uniform(0.0, 4.0))
         self.start = ped.position.copy()
         self.resume_speed = ped.preferred_speed * 0.9
         ped.leaving = False

@@ -149,6 +149,12 @@ class Pedestrian:
     extra: dict = field(default_factory=dict)
     pos: np.ndarray = field(default_factory=lambda: np.zeros(2))
     """Position [m], refreshed by the world before behaviours run (cheaper than pymunk reads)."""
+    rng: np.random.Generator | None = None
+    """Where the behaviour's choices are drawn: the world's stream, or with
+    ``episode.random_streams = "per_person"`` this person's own."""
+    response_rng: np.random.Generator | None = None
+    """With ``"per_person"`` streams, this person's own stream of responses to the robot (None:
+    responses come from the env's one response stream)."""
 
     @property
     def position(self) -> np.ndarray:

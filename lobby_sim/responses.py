@@ -10,6 +10,7 @@ For each addressed person the outcome is one of ``engage`` (stops and interacts)
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -136,8 +137,14 @@ class ResponseModel:
         return p / p.sum()
 
     def respond(self, snap: WorldSnapshot, action_id: int, target_ids: list[int],
-                rng: np.random.Generator) -> list[Response]:
-        """Draw a response for every addressed person present in ``snap``."""
+                rng: np.random.Generator,
+                rng_of: Callable[[int], np.random.Generator | None] | None = None
+                ) -> list[Response]:
+        """Draw a response for every addressed person present in ``snap``.
+
+        Each is drawn from ``rng_of(ped_id)`` where that gives a generator (the person's own
+        stream, ``episode.random_streams = "per_person"``), else from ``rng``.
+        """
         if action_id == 0:
             return []
         present = [t for t in target_ids if snap.index_of(t) >= 0]
@@ -147,7 +154,8 @@ class ResponseModel:
             g = int(snap.group_ids[row])
             group_size = int((snap.group_ids == g).sum()) if g >= 0 else 1
             p = self.probabilities(snap, row, action_id, max(group_size, len(present)))
-            kind = RESPONSES[int(rng.choice(4, p=p))]
+            own = rng_of(pid) if rng_of is not None else None
+            kind = RESPONSES[int((rng if own is None else own).choice(4, p=p))]
             out.append(Response(pid, kind, tuple(float(x) for x in p)))
         return out
 

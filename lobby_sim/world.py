@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pymunk
@@ -78,6 +78,18 @@ def _turn_toward(cur: np.ndarray, target: np.ndarray, max_step: float) -> np.nda
     return _wrap(cur + np.minimum(np.maximum(_wrap(target - cur), -max_step), max_step))
 
 
+class PartyStreams(NamedTuple):
+    """A party's own random streams (``episode.random_streams = "per_person"``).
+
+    Attributes:
+        door: its tries at the doorway (size and places; a party that waits tries again).
+        members: its members once it enters (exit, attributes, plan, each one's own streams).
+    """
+
+    door: np.random.Generator
+    members: np.random.Generator
+
+
 @dataclass
 class VisitRecord:
     """What happened to one visitor, kept for summaries and tests (times [s], lengths [m])."""
@@ -142,7 +154,9 @@ class World:
 
     Args:
         cfg: the scenario.
-        rng: the only source of randomness (arrivals, attributes, behaviours).
+        rng: the only source of randomness (arrivals, attributes, behaviours). With
+            ``cfg.episode.random_streams == "per_person"`` it draws the arrivals and a seed per
+            party, from which the party's and each member's own streams come.
         warmup: seconds simulated before time 0, so the lobby is not empty at the start [s].
     """
 
@@ -151,6 +165,7 @@ class World:
             raise TypeError("rng: expected a numpy.random.Generator (seed it via reset(seed=...))")
         self.cfg = cfg
         self.rng = rng
+        self._per_person = cfg.episode.random_streams == "per_person"
         self.time = 0.0
         self.start_hour = float(rng.uniform(*cfg.episode.start_hour))
         self.robot = Robot(cfg)
@@ -184,9 +199,10 @@ class World:
         self._mix_names = [k for k in INTENTIONS if cfg.arrivals.intention_mix.get(k, 0) > 0]
         self._mix_p = self._normalised([cfg.arrivals.intention_mix[k] for k in self._mix_names])
         self._next_arrival = self._draw_interarrival()
-        self._pending: list[tuple[str, int]] = []  # parties waiting for a free spawn spot
+        # Parties waiting for a free spawn spot: (intention, portal index, their streams).
+        self._pending: list[tuple[str, int, PartyStreams | None]] = []
         for _ in range(int(rng.poisson(cfg.arrivals.initial_parties))):
-            self._pending.append((self._draw_intention(), self._draw_portal()))
+            self._pending.append(self._draw_party())
         if warmup > 0:
             dt = 1.0 / cfg.episode.sim_hz
             for _ in range(int(round(warmup / dt))):
@@ -268,27 +284,27 @@ class World:
         """Positions of the points of interest [m]."""
         return [np.array(p.position, float) for p in self.cfg.lobby.points_of_interest]
 
-    def random_waiting_spot(self) -> np.ndarray:
-        """A random spot in the waiting area [m]."""
+    def random_waiting_spot(self, rng: np.random.Generator) -> np.ndarray:
+        """A random spot in the waiting area [m], drawn from ``rng`` (the asking person's)."""
         x1, y1, x2, y2 = self.cfg.lobby.waiting_area
-        return np.array((self.rng.uniform(x1 + 0.3, x2 - 0.3),
-                         self.rng.uniform(y1 + 0.3, y2 - 0.3)))
+        return np.array((rng.uniform(x1 + 0.3, x2 - 0.3), rng.uniform(y1 + 0.3, y2 - 0.3)))
 
-    def _spot_in_front(self, dist: float, spread: float) -> np.ndarray:
-        ang = self.robot.yaw + float(self.rng.uniform(-spread, spread))
+    def _spot_in_front(self, dist: float, spread: float, rng: np.random.Generator
+                       ) -> np.ndarray:
+        ang = self.robot.yaw + float(rng.uniform(-spread, spread))
         p = self.robot.position + dist * np.array((math.cos(ang), math.sin(ang)))
         lob = self.cfg.lobby
         return np.clip(p, 0.6, (lob.width - 0.6, lob.depth - 0.6))
 
-    def photo_spot(self) -> np.ndarray:
-        """A spot in front of the robot at the scenario's photo distance [m]."""
+    def photo_spot(self, rng: np.random.Generator) -> np.ndarray:
+        """A spot in front of the robot at the scenario's photo distance [m], from ``rng``."""
         lo, hi = self.cfg.lobby.photo_spot_distance
         # Keep clear of the range ends: people stop up to half a metre short of their spot.
-        return self._spot_in_front(float(self.rng.uniform(lo + 0.5, hi - 0.6)), 0.5)
+        return self._spot_in_front(float(rng.uniform(lo + 0.5, hi - 0.6)), 0.5, rng)
 
-    def service_spot(self) -> np.ndarray:
-        """A spot about 1 m in front of the robot [m]."""
-        return self._spot_in_front(float(self.rng.uniform(0.9, 1.15)), 0.35)
+    def service_spot(self, rng: np.random.Generator) -> np.ndarray:
+        """A spot about 1 m in front of the robot [m], drawn from ``rng``."""
+        return self._spot_in_front(float(rng.uniform(0.9, 1.15)), 0.35, rng)
 
     def clamp_inside(self, point: np.ndarray) -> np.ndarray:
         """``point`` moved at least 0.6 m inside the walls and out of obstacles [m]."""
@@ -387,6 +403,18 @@ class World:
     def _draw_portal(self) -> int:
         return int(self.rng.choice(len(self.cfg.lobby.portals), p=self._portal_arrival_p))
 
+    def _draw_party(self) -> tuple[str, int, PartyStreams | None]:
+        """A new party's (intention, portal index, streams), drawn from the arrival stream."""
+        intention, portal = self._draw_intention(), self._draw_portal()
+        return intention, portal, self._party_streams()
+
+    def _party_streams(self) -> PartyStreams | None:
+        """A new party's own streams with per-person streams (a seed from ``rng``), else None."""
+        if not self._per_person:
+            return None
+        door, members = np.random.default_rng(int(self.rng.integers(2**63))).spawn(2)
+        return PartyStreams(door, members)
+
     def _portal(self, name: str):
         return next(p for p in self.cfg.lobby.portals if p.name == name)
 
@@ -416,14 +444,14 @@ class World:
         return np.array((float(cx) + inward * nx + lateral * tx,
                          float(cy) + inward * ny + lateral * ty))
 
-    def _choose_exit(self, entry: str, intention: str) -> str:
+    def _choose_exit(self, entry: str, intention: str, rng: np.random.Generator) -> str:
         portals = self.cfg.lobby.portals
         w = np.array([p.exit_weight for p in portals], float)
         if intention == "passing" and len(portals) > 1:
             w = np.where([p.name == entry for p in portals], 0.0, w)
             if w.sum() <= 0:
                 w = np.array([p.exit_weight for p in portals], float)
-        return portals[int(self.rng.choice(len(portals), p=w / w.sum()))].name
+        return portals[int(rng.choice(len(portals), p=w / w.sum()))].name
 
     def spawn_party(self, intention: str, portal: str, **attributes: Any) -> list[int]:
         """Add a party now at the portal named ``portal`` (scripted scenarios and tests).
@@ -446,18 +474,23 @@ class World:
         first = self._next_id
         self._forced_attributes = attributes
         try:
-            ok = self._spawn_party(intention, names.index(portal))
+            ok = self._spawn_party(intention, names.index(portal), self._party_streams())
         finally:
             self._forced_attributes = {}
         self._rebuild_arrays()
         return list(range(first, self._next_id)) if ok else []
 
-    def _spawn_party(self, intention: str, portal_index: int) -> bool:
+    def _spawn_party(self, intention: str, portal_index: int,
+                     streams: PartyStreams | None = None) -> bool:
         """Add a party at a portal; False (try later) if the doorway is occupied.
 
-        Called right after :meth:`_sync_to_peds` (the objects and the arrays agree).
+        Called right after :meth:`_sync_to_peds` (the objects and the arrays agree). Each try
+        draws the party's size and places from ``streams.door`` (else the world's stream); its
+        members, once it enters, from ``streams.members``.
         """
-        cfg, rng = self.cfg, self.rng
+        cfg = self.cfg
+        rng = self.rng if streams is None else streams.door
+        members_rng = self.rng if streams is None else streams.members
         portal = cfg.lobby.portals[portal_index]
         size = int(rng.integers(cfg.arrivals.group_size[0], cfg.arrivals.group_size[1] + 1)) \
             if intention == "group" else 1
@@ -483,23 +516,24 @@ class World:
         if intention == "group":
             group_id = self._next_group
             self._next_group += 1
-        exit_name = self._choose_exit(portal.name, intention)
+        exit_name = self._choose_exit(portal.name, intention, members_rng)
         n, _ = self._portal_frame(portal)
         members = []
         for k, s in enumerate(spots):
             members.append(self._add_pedestrian(
                 intention, s, math.atan2(n[1], n[0]), group_id, portal.name, exit_name,
-                child_ok=size > 1 and k > 0))
+                child_ok=size > 1 and k > 0, rng=members_rng))
         if intention == "group":
-            plan = GroupPlan(group_id, members[0].ped_id, rng)
+            plan = GroupPlan(group_id, members[0].ped_id, members_rng)
             self._plans[group_id] = plan
             for k, m in enumerate(members):
                 m.behaviour = GroupMember(m, self, plan, k)
         return True
 
     def _add_pedestrian(self, intention: str, pos: np.ndarray, yaw: float, group_id: int,
-                        entry: str, exit_name: str, child_ok: bool) -> Pedestrian:
-        cfg, rng = self.cfg.pedestrians, self.rng
+                        entry: str, exit_name: str, child_ok: bool,
+                        rng: np.random.Generator) -> Pedestrian:
+        cfg = self.cfg.pedestrians
         attrs = sample_attributes(rng, intention, child_allowed=child_ok)
         hurried = intention == "passing" and rng.random() < self.cfg.arrivals.hurried_fraction
         forced = dict(self._forced_attributes)
@@ -525,6 +559,10 @@ class World:
             body_yaw=yaw, head_yaw=yaw, **attrs,
         )
         ped.pos = np.array(pos, dtype=np.float64)
+        if self._per_person:
+            ped.rng, ped.response_rng = rng.spawn(2)
+        else:
+            ped.rng = self.rng
         self._next_id += 1
         self.peds.append(ped)
         self._bodies[ped.ped_id] = ped
@@ -584,7 +622,7 @@ class World:
 
     def _arrivals(self) -> None:
         while self.time >= self._next_arrival:
-            self._pending.append((self._draw_intention(), self._draw_portal()))
+            self._pending.append(self._draw_party())
             self._next_arrival = self._draw_interarrival()
         if self._pending:
             self._sync_to_peds()

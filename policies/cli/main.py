@@ -436,7 +436,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     """
     from policies.train.finetune import finetune
 
-    for name in ("steps", "envs", "n_steps"):
+    for name in ("steps", "envs", "n_steps", "batch_size", "epochs"):
         if getattr(args, name) < 1:
             raise CliError(f"--{name.replace('_', '-')}: expected at least 1, "
                            f"got {getattr(args, name)}")
@@ -448,6 +448,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
                        f"got {args.kl_coef_min}")
     m = finetune(args.run, args.scenario, args.steps, args.envs, args.out, seed=args.seed,
                  overrides=_overrides(args.set), bc_coef=args.bc_coef, n_steps=args.n_steps,
+                 batch_size=args.batch_size, n_epochs=args.epochs,
                  lr=args.lr, resume=args.resume, trigger_temperature=args.temperature,
                  action_temperature=args.action_temperature,
                  action_sampling=args.action_sampling, trainable=args.trainable,
@@ -839,6 +840,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --kl-target: halve the coefficient no lower than this (default 0, "
                         "PPO's rule, which has no floor)")
     p.add_argument("--n-steps", type=int, default=256, help="PPO rollout length per env")
+    p.add_argument("--batch-size", type=int, default=64,
+                   help="PPO minibatch size [env-steps]; advantages are normalised per minibatch, "
+                        "and at ~2%% greeting steps a minibatch of 64 holds one or two greetings")
+    p.add_argument("--epochs", type=int, default=4, help="PPO epochs over each rollout")
     p.add_argument("--lr", type=_positive_float, default=1e-4, help="PPO learning rate")
     p.add_argument("--temperature", type=_positive_float, default=0.5,
                    help="τ of the sampled trigger σ((y - logit H) / τ); H = the run's threshold")

@@ -28,6 +28,8 @@ def test_simulate_prints_a_summary_table(capsys):
     (["evaluate-online", "--policy", "/nonexistent/run"], "/nonexistent/run"),
     (["finetune", "--run", "R", "--steps", "8", "--out", "F", "--keep-checkpoints", "-1"],
      "--keep-checkpoints"),
+    (["finetune", "--run", "R", "--steps", "8", "--out", "F", "--batch-size", "0"],
+     "--batch-size"),
     (["finetune", "--run", "R", "--steps", "8", "--out", "F", "--kl-coef", "0.1",
       "--kl-coef-min", "0.2"], "--kl-coef-min"),
     (["evaluate-online", "--policy", "reactive", "--workers", "0"], "--workers"),

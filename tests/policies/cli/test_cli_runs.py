@@ -180,13 +180,15 @@ def test_finetune_says_how_it_rounds_the_steps_before_starting_and_records_both(
     out = tmp_path / "ft"
     capsys.readouterr()
     assert main(["finetune", "--run", str(run), "--steps", "20", "--envs", "1",
-                 "--n-steps", "64", "--out", str(out), *SMALL]) == 0
+                 "--n-steps", "64", "--batch-size", "32", "--epochs", "2", "--out", str(out),
+                 *SMALL]) == 0
     captured = capsys.readouterr()
     notes = [line for line in captured.err.splitlines() if "rounds up" in line]
     assert len(notes) == 1
     assert "--steps 20 rounds up to 64" in notes[0] and "--n-steps 64 x --envs 1" in notes[0]
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["steps_requested"] == 20 and manifest["steps"] == 64
+    assert manifest["ppo"]["batch_size"] == 32 and manifest["ppo"]["n_epochs"] == 2
     assert "64 steps" in captured.out
     # Asked for a whole number of rollouts: nothing to say.
     from policies.train.finetune import planned_steps
