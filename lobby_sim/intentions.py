@@ -386,7 +386,7 @@ class Waiting(Behaviour):
     def __init__(self, ped: Pedestrian, world: WorldView):
         super().__init__(ped, world)
         rng = ped.rng
-        self.spot = world.random_waiting_spot(ped.rng)
+        self.spot = world.random_waiting_spot(rng)
         self.stay = float(rng.uniform(30.0, 90.0))
         self.sits = rng.random() < 0.6
         self.on_phone = rng.random() < 0.6

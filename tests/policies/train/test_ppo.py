@@ -42,6 +42,12 @@ def random_obs(b: int, persons: int, seed: int, empty_last: tuple[int, ...] = ()
             "classes": torch.tensor(np.where(mask, 1, 0)), "mask": torch.tensor(mask)}
 
 
+def bc_output(bc, b: int, persons: int, seed: int):
+    """The BC model's heads on ``random_obs(b, persons, seed)``, without gradients."""
+    with torch.no_grad():
+        return bc(random_obs(b, persons=persons, seed=seed))
+
+
 def make_env(n=2):
     from stable_baselines3.common.env_util import make_vec_env
 
@@ -125,9 +131,7 @@ def test_category_sampling_is_a_distribution_over_categories(checkpoint):
 
     _, bc = checkpoint
     b = 3
-    obs = random_obs(b, persons=2, seed=1)
-    with torch.no_grad():
-        out = bc(obs)
+    out = bc_output(bc, b, persons=2, seed=1)
     groups = GROUPS
     with torch.no_grad():
         dist = TFVTDistribution(out, threshold=0.4, groups=groups, action_sampling="category")
@@ -171,9 +175,7 @@ def test_action_temperature_sharpens_sampling_around_an_unchanged_mode(checkpoin
 
     _, bc = checkpoint
     b = 4
-    obs = random_obs(b, persons=3, seed=2)
-    with torch.no_grad():
-        out = bc(obs)
+    out = bc_output(bc, b, persons=3, seed=2)
     args = (0.4, 1.0, GROUPS, "category")
     plain, sharp = (TFVTDistribution(out, *args, action_temperature=t) for t in (1.0, 0.3))
     torch.testing.assert_close(sharp.mode(), plain.mode())  # the deployed policy is the same
